@@ -1,0 +1,47 @@
+"""The ``ovla-data`` command: one Typer app composed from one module per command."""
+
+from __future__ import annotations
+
+import typer
+
+from ovla_data import __version__
+from ovla_data.cli import inspect_cmd, templates_cmd, validate_cmd
+from ovla_data.cli._errors import OvlaGroup
+
+app = typer.Typer(
+    name="ovla-data",
+    cls=OvlaGroup,
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+    context_settings={"help_option_names": ["-h", "--help"]},
+)
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"ovla-data {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def root(
+    ctx: typer.Context,
+    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
+                                 help="Print the version and exit."),
+    debug: bool = typer.Option(False, "--debug", help="Show tracebacks of known errors too."),
+) -> None:
+    """Build ObjectVLA-style grounding data: capture -> annotate -> review -> mix.
+
+    Example: ovla-data templates render --object apple --box 64,48,320,240 --size 640x480
+    """
+    ctx.meta["ovla_debug"] = debug
+
+
+app.add_typer(templates_cmd.app, name="templates")
+app.command("inspect")(inspect_cmd.inspect)
+app.command("validate")(validate_cmd.validate)
+
+
+def main() -> None:
+    app()

@@ -1,0 +1,33 @@
+"""Fixtures that build tiny real shard sets on disk (in the spirit of lerobot's factories)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+
+from ovla_data.records import AnnotatedImage, CapturedImage, RobotStep
+from ovla_data.shards import ShardWriter
+
+from factories import make_annotated, make_captured, make_robot_step
+
+
+@pytest.fixture
+def shard_set_factory(tmp_path: Path) -> Callable[..., Path]:
+    """Write ``rows`` rows of a row kind into a new shard set under tmp_path; return its path."""
+    counter = iter(range(10_000))
+
+    def factory(rows: int = 10, kind: str = "annotated", **writer_args) -> Path:
+        out = tmp_path / f"set-{next(counter)}"
+        make = {"captured": make_captured, "annotated": make_annotated}.get(kind)
+        if kind == "robot":
+            model, items = RobotStep, [make_robot_step(i // 5, i % 5) for i in range(rows)]
+        else:
+            model = CapturedImage if kind == "captured" else AnnotatedImage
+            items = [make(i) for i in range(rows)]
+        with ShardWriter(out, model, command="test", **writer_args) as writer:
+            writer.write_many(items)
+        return out
+
+    return factory
