@@ -17,7 +17,7 @@ import shlex
 import sys
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -45,7 +45,7 @@ FILE_TEMPLATE = "part-{worker:05d}-{index:05d}.parquet"
 
 def utc_now() -> str:
     """The current time as ISO 8601 UTC with seconds, as records store times."""
-    return datetime.now(timezone.utc).isoformat(timespec="seconds")
+    return datetime.now(UTC).isoformat(timespec="seconds")
 
 
 def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
