@@ -573,7 +573,9 @@ def test_instruction_round_trip(task, name) -> None:
     assert match is not None
     if match.task == task:
         # a trailing "." or "!" ends the sentence, so a name ending in one loses it there
-        expected = clean[:-1].rstrip() if text.endswith(clean) and clean[-1] in ".!" else clean
+        # (unless nothing else is left of it)
+        loses_end = text.endswith(clean) and clean[-1] in ".!" and clean[:-1].strip()
+        expected = clean[:-1].rstrip() if loses_end else clean
         assert match.object == expected
     else:  # a name may itself spell another task's words ("x from the bin")
         assert render_instruction(match.task, match.object) == text
