@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import os
 
-import click
 import typer
 from typer.core import TyperGroup
 
@@ -39,18 +38,16 @@ def one_line(err: BaseException) -> str:
     return " ".join(text.split())
 
 
-def debug_enabled(ctx: click.Context) -> bool:
+def debug_enabled(ctx: typer.Context) -> bool:
     return bool(ctx.meta.get("ovla_debug")) or os.environ.get("OVLA_DEBUG", "") not in ("", "0")
 
 
 class OvlaGroup(TyperGroup):
     """The root command group: maps known errors at the one place every command passes."""
 
-    def invoke(self, ctx: click.Context):
+    def invoke(self, ctx: typer.Context):
         try:
             return super().invoke(ctx)
-        except (click.exceptions.Exit, click.ClickException, click.Abort):
-            raise
         except Exception as err:
             code = exit_code_for(err)
             if code is None or debug_enabled(ctx):
