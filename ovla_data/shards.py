@@ -125,6 +125,8 @@ def prepare_output(directory: Path, *, overwrite: bool = False, resume: bool = F
         path = directory / entry
         if entry == MARKERS_DIR:
             for marker in path.iterdir():
+                if resume and marker.name.startswith("task-"):
+                    continue
                 if marker.name.removesuffix(".json") not in keep:
                     marker.unlink()
         elif entry not in keep:

@@ -1,0 +1,8 @@
+"""``ovla-data capture``: bring images and robot episodes into shard sets."""
+
+from __future__ import annotations
+
+import typer
+
+app = typer.Typer(help="Capture phone photos, camera snapshots, robot episodes or sim renders "
+                       "into shard sets.", no_args_is_help=True)

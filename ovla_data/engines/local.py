@@ -1,0 +1,68 @@
+"""The local engine: one process per core, each task written to its own files, resumable."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+from typing import Any
+
+from ovla_data.engines.base import Stage, StageResult, pending_tasks, remove_task_markers, run_task
+from ovla_data.records import ParentRef, QuarantineEntry
+from ovla_data.shards import prepare_output, write_manifest
+
+
+def default_workers() -> int:
+    """One worker per core this process may use."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def run_local(
+    stage: Stage,
+    directory: str | Path,
+    *,
+    workers: int | None = None,
+    resume: bool = False,
+    overwrite: bool = False,
+    parents: Sequence[ParentRef] = (),
+    command: str | None = None,
+    info: dict[str, Any] | None = None,
+    quarantine: Sequence[QuarantineEntry] = (),
+    progress: Callable[[int], None] | None = None,
+) -> StageResult:
+    """Run every task of ``stage`` into the shard set at ``directory`` and write its manifest.
+
+    ``workers=1`` runs in this process (no pickling, easy to debug); more uses a process pool.
+    With ``resume`` the completed tasks of an unfinished run are kept and skipped. ``progress``
+    is called with the number of tasks just finished (for a progress bar).
+    """
+    directory = Path(directory)
+    prepare_output(directory, overwrite=overwrite, resume=resume)
+    if not resume:
+        remove_task_markers(directory)
+    todo = pending_tasks(directory, len(stage.tasks))
+    skipped = len(stage.tasks) - len(todo)
+    if progress is not None and skipped:
+        progress(skipped)
+    workers = default_workers() if workers is None else max(1, workers)
+    if workers == 1 or len(todo) <= 1:
+        for index in todo:
+            run_task(stage, index, directory)
+            if progress is not None:
+                progress(1)
+    else:
+        with ProcessPoolExecutor(max_workers=min(workers, len(todo))) as pool:
+            futures = [pool.submit(run_task, stage, index, directory) for index in todo]
+            for future in as_completed(futures):
+                future.result()
+                if progress is not None:
+                    progress(1)
+    manifest = write_manifest(directory, stage.model, parents=parents, command=command,
+                              info=info, quarantine=quarantine)
+    remove_task_markers(directory)
+    return StageResult(rows=manifest.num_rows, tasks_run=len(todo), tasks_skipped=skipped,
+                       quarantine=list(quarantine))
