@@ -5,7 +5,7 @@ from __future__ import annotations
 import typer
 
 from ovla_data import __version__
-from ovla_data.cli import inspect_cmd, templates_cmd, validate_cmd
+from ovla_data.cli import capture, inspect_cmd, templates_cmd, validate_cmd
 from ovla_data.cli._errors import OvlaGroup
 
 app = typer.Typer(
@@ -38,6 +38,7 @@ def root(
     ctx.meta["ovla_debug"] = debug
 
 
+app.add_typer(capture.app, name="capture")
 app.add_typer(templates_cmd.app, name="templates")
 app.command("inspect")(inspect_cmd.inspect)
 app.command("validate")(validate_cmd.validate)

@@ -97,16 +97,17 @@ def _owned(name: str) -> bool:
     )
 
 
-def prepare_output(directory: Path, *, overwrite: bool = False, resume: bool = False) -> None:
-    """Make ``directory`` ready for a new shard set, refusing to clobber anything by accident.
+def check_output(directory: str | Path, *, overwrite: bool = False) -> None:
+    """Refuse an output directory that would clobber something, before any work starts.
 
     An existing complete set needs ``overwrite``; a directory holding files the shard store did
-    not write is refused. With ``resume`` the completed files of an unfinished run are kept.
+    not write is always refused.
     """
     directory = Path(directory)
     if directory.exists() and not directory.is_dir():
         raise ShardSetError(f"{directory} exists and is not a directory")
-    directory.mkdir(parents=True, exist_ok=True)
+    if not directory.exists():
+        return
     entries = os.listdir(directory)
     foreign = sorted(e for e in entries if not _owned(e))
     if foreign:
@@ -114,12 +115,23 @@ def prepare_output(directory: Path, *, overwrite: bool = False, resume: bool = F
             f"{directory} is not empty and is not a shard set (found {foreign[0]!r}): "
             "choose a new or empty output directory"
         )
-    complete = MANIFEST_NAME in entries
-    if complete and not overwrite:
+    if MANIFEST_NAME in entries and not overwrite:
         raise ShardSetError(
             f"{directory} already holds a shard set: pass --overwrite to replace it, "
             "or choose another output directory"
         )
+
+
+def prepare_output(directory: Path, *, overwrite: bool = False, resume: bool = False) -> None:
+    """Make ``directory`` ready for a new shard set (see ``check_output`` for what is refused).
+
+    With ``resume`` the completed files of an unfinished run are kept.
+    """
+    directory = Path(directory)
+    check_output(directory, overwrite=overwrite)
+    directory.mkdir(parents=True, exist_ok=True)
+    entries = os.listdir(directory)
+    complete = MANIFEST_NAME in entries
     keep = set(completed_files(directory)) if resume and not complete else set()
     for entry in entries:
         path = directory / entry

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from ovla_data.records import (
@@ -14,6 +16,9 @@ from ovla_data.records import (
     RobotStep,
     make_sample_id,
 )
+
+SHARED_MESHES = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "meshes"
+"""The project's real test meshes (``../shared/data/meshes`` beside the checkout)."""
 
 
 def encode_jpeg(width: int, height: int, seed: int = 0) -> bytes:
