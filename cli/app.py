@@ -5,7 +5,14 @@ from __future__ import annotations
 import typer
 
 from ovla_data import __version__
-from ovla_data.cli import capture, inspect_cmd, templates_cmd, validate_cmd
+from ovla_data.cli import (
+    annotate_cmd,
+    capture,
+    eval_cmd,
+    inspect_cmd,
+    templates_cmd,
+    validate_cmd,
+)
 from ovla_data.cli._errors import OvlaGroup
 
 app = typer.Typer(
@@ -39,6 +46,8 @@ def root(
 
 
 app.add_typer(capture.app, name="capture")
+app.command("annotate")(annotate_cmd.annotate)
+app.command("eval")(eval_cmd.evaluate)
 app.add_typer(templates_cmd.app, name="templates")
 app.command("inspect")(inspect_cmd.inspect)
 app.command("validate")(validate_cmd.validate)

@@ -25,10 +25,15 @@ class DetectorError(OvlaError):
 
 @dataclass(frozen=True)
 class DetectionRequest:
-    """One image (H x W x 3 uint8 RGB) and the object names to find in it."""
+    """One image (H x W x 3 uint8 RGB) and the object names to find in it.
+
+    ``meta`` carries what the row knows besides pixels (``sample_id``, sim ``truth``), for the
+    backends that use it (``fixed``, ``sim-gt``); model backends ignore it.
+    """
 
     image: np.ndarray
     queries: tuple[str, ...]
+    meta: dict[str, Any] = field(default_factory=dict, compare=False)
 
     def __post_init__(self) -> None:
         image = self.image

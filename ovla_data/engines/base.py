@@ -72,5 +72,24 @@ def pending_tasks(directory: Path, n_tasks: int) -> list[int]:
 
 
 def remove_task_markers(directory: Path) -> None:
+    """Drop the task markers and the run key (after a manifest makes them moot)."""
     for marker in (Path(directory) / MARKERS_DIR).glob("task-*.done"):
         marker.unlink()
+    (Path(directory) / MARKERS_DIR / RUN_KEY).unlink(missing_ok=True)
+
+
+RUN_KEY = "task-run.key"
+
+
+def read_run_key(directory: Path) -> str | None:
+    """The key of the unfinished run in ``directory``, if one left its markers."""
+    path = Path(directory) / MARKERS_DIR / RUN_KEY
+    try:
+        return path.read_text(encoding="utf-8").strip()
+    except OSError:
+        return None
+
+
+def write_run_key(directory: Path, key: str) -> None:
+    (Path(directory) / MARKERS_DIR).mkdir(parents=True, exist_ok=True)
+    write_atomic(Path(directory) / MARKERS_DIR / RUN_KEY, key)

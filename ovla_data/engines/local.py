@@ -8,7 +8,15 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
-from ovla_data.engines.base import Stage, StageResult, pending_tasks, remove_task_markers, run_task
+from ovla_data.engines.base import (
+    Stage,
+    StageResult,
+    pending_tasks,
+    read_run_key,
+    remove_task_markers,
+    run_task,
+    write_run_key,
+)
 from ovla_data.records import ParentRef, QuarantineEntry
 from ovla_data.shards import prepare_output, write_manifest
 
@@ -28,6 +36,7 @@ def run_local(
     workers: int | None = None,
     resume: bool = False,
     overwrite: bool = False,
+    run_key: str | None = None,
     parents: Sequence[ParentRef] = (),
     command: str | None = None,
     info: dict[str, Any] | None = None,
@@ -37,13 +46,18 @@ def run_local(
     """Run every task of ``stage`` into the shard set at ``directory`` and write its manifest.
 
     ``workers=1`` runs in this process (no pickling, easy to debug); more uses a process pool.
-    With ``resume`` the completed tasks of an unfinished run are kept and skipped. ``progress``
-    is called with the number of tasks just finished (for a progress bar).
+    With ``resume`` the completed tasks of an unfinished run are kept and skipped; with a
+    ``run_key`` (a hash of everything that decides the output) an unfinished run of the same
+    key resumes by itself, so rerunning the same command finishes the job. ``progress`` is
+    called with the number of tasks just finished (for a progress bar).
     """
     directory = Path(directory)
+    resume = resume or (run_key is not None and read_run_key(directory) == run_key)
     prepare_output(directory, overwrite=overwrite, resume=resume)
     if not resume:
         remove_task_markers(directory)
+    if run_key is not None:
+        write_run_key(directory, run_key)
     todo = pending_tasks(directory, len(stage.tasks))
     skipped = len(stage.tasks) - len(todo)
     if progress is not None and skipped:

@@ -1,0 +1,70 @@
+"""``ovla-data annotate``: boxes from an open-vocabulary detector, with review flags."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+from ovla_data.cli._progress import progress_bar
+
+
+def annotate(
+    captures: Path = typer.Argument(..., help="Captures (capture phone, camera or sim)."),
+    out: Path = typer.Option(..., "--out", "-o", help="The annotated shard set to write."),
+    detector: str = typer.Option("auto", "--detector", "-d",
+                                 help="auto, border, transformers, dinox, exemplar, sim-gt, "
+                                      "fixed (auto: dinox with DDS_CLOUDAPI_TOKEN, else a "
+                                      "local --model, else border)."),
+    model: str | None = typer.Option(None, "--model", "-m",
+                                     help="Local model directory or hub id (transformers), or "
+                                          "the JSON file of the fixed detector."),
+    options: str | None = typer.Option(None, "--options",
+                                       help='Detector options as JSON: {"device": "cpu"}.'),
+    threshold: float = typer.Option(0.1, "--threshold", help="Lowest candidate score kept."),
+    top_k: int = typer.Option(5, "--top-k", help="Candidates kept per row."),
+    auto_accept: float = typer.Option(0.5, "--auto-accept",
+                                      help="Lowest top score accepted without review."),
+    batch_size: int = typer.Option(8, "--batch-size", help="Images per detector call."),
+    cache_dir: Path | None = typer.Option(None, "--cache-dir",
+                                          help="Detection cache (default $OVLA_CACHE_DIR or "
+                                               "~/.cache/ovla-data)."),
+    no_cache: bool = typer.Option(False, "--no-cache", help="Do not read or write the cache."),
+    allow_download: bool = typer.Option(False, "--allow-download",
+                                        help="Let transformers fetch --model from the hub."),
+    workers: int | None = typer.Option(None, "--workers", "-j",
+                                       help="Processes (default: one per core)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing shard set."),
+) -> None:
+    """Run a detector over captures: top-K candidates, a chosen box and a review status.
+
+    Example: ovla-data annotate data/sim-images --out data/sim-annotated --detector border
+
+    Rerun the same command after a crash: it finishes only the unfinished row groups.
+    """
+    from ovla_data.annotate import AnnotateError
+    from ovla_data.annotate import annotate as run_annotate
+    from ovla_data.shards import ShardReader
+
+    extra = {}
+    if options:
+        try:
+            extra = json.loads(options)
+        except json.JSONDecodeError as err:
+            raise AnnotateError(f"--options is not JSON: {err}") from None
+        if not isinstance(extra, dict):
+            raise AnnotateError("--options must be a JSON object")
+    if allow_download:
+        extra["allow_download"] = True
+    tasks = len(ShardReader(captures).row_groups())
+    with progress_bar("annotating", tasks) as advance:
+        summary = run_annotate(
+            captures, out, detector=detector, model=model, options=extra, threshold=threshold,
+            top_k=top_k, auto_accept=auto_accept, batch_size=batch_size, cache_dir=cache_dir,
+            use_cache=not no_cache, workers=workers, overwrite=overwrite, progress=advance)
+    typer.echo(f"detector: {summary.detector}")
+    typer.echo(f"wrote {summary.rows} rows to {out}: {summary.auto} auto-accepted, "
+               f"{summary.needs_review} need review")
+    if summary.reasons:
+        typer.echo("review reasons: " + ", ".join(f"{k} {v}" for k, v in summary.reasons.items()))
