@@ -318,10 +318,10 @@ def test_401_names_the_token_variable(stub, make):
 
 
 def test_timeout_is_retried(stub, make, sleeps):
-    stub.on("POST", Reply(delay_s=0.2, body={"code": 0, "data": {"task_uuid": "late"}}),
+    stub.on("POST", Reply(delay_s=2.0, body={"code": 0, "data": {"task_uuid": "late"}}),
             created())
     stub.on("GET", status("success"))
-    make(timeout_s=0.05).detect([request()])
+    make(timeout_s=0.5).detect([request()])
     posts = stub.calls("POST")
     assert len(posts) == 2 and sleeps == [1.0]
     assert posts[0].headers["Idempotency-Key"] == posts[1].headers["Idempotency-Key"]
@@ -329,9 +329,9 @@ def test_timeout_is_retried(stub, make, sleeps):
 
 
 def test_timeouts_forever_give_up(stub, make):
-    stub.on("POST", Reply(delay_s=0.2, body={"code": 0}))
+    stub.on("POST", Reply(delay_s=2.0, body={"code": 0}))
     with pytest.raises(DetectorError, match="after 2 attempts: timed out"):
-        make(timeout_s=0.05, max_retries=1).detect([request()])
+        make(timeout_s=0.5, max_retries=1).detect([request()])
 
 
 def test_connection_refused_is_retried_then_reported(sleeps):
