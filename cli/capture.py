@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import typer
 
-from ovla_data.cli import capture_sim
+from ovla_data.cli import capture_robot, capture_sim
 
 app = typer.Typer(help="Capture phone photos, camera snapshots, robot episodes or sim renders "
                        "into shard sets.", no_args_is_help=True)
 
 app.command("sim")(capture_sim.sim)
+app.command("robot")(capture_robot.robot)

@@ -303,7 +303,7 @@ def annotate(
     if name in ("transformers", "dinox"):
         opts.setdefault("threshold", threshold)
     spec = DetectorSpec(name, opts)
-    spec.build().close()  # fail fast on a bad model, token or option, before any work
+    _worker_detector(spec)  # fail fast on a bad model, token or option; reused in-process
     rules = DecisionRules(auto_accept=auto_accept)
     cache = str(cache_dir or default_cache_dir()) if use_cache else None
     stage_fn = AnnotateStage(str(Path(captures).resolve()), spec, rules, top_k, threshold,

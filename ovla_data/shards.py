@@ -88,6 +88,36 @@ def _payload_bytes(value: Any) -> int:
     return 8
 
 
+def _leaves(schema) -> Iterator[tuple[str, Any]]:
+    """(Parquet path, Arrow type) of every leaf column, e.g. ``images.list.element.bytes``."""
+    import pyarrow as pa
+
+    def walk(prefix: str, arrow_type) -> Iterator[tuple[str, Any]]:
+        if pa.types.is_struct(arrow_type):
+            for i in range(arrow_type.num_fields):
+                child = arrow_type.field(i)
+                yield from walk(f"{prefix}.{child.name}", child.type)
+        elif pa.types.is_list(arrow_type):
+            yield from walk(f"{prefix}.list.element", arrow_type.value_type)
+        else:
+            yield prefix, arrow_type
+
+    for field in schema:
+        yield from walk(field.name, field.type)
+
+
+def leaf_paths(schema) -> list[str]:
+    return [path for path, _ in _leaves(schema)]
+
+
+def binary_leaf_paths(schema) -> set[str]:
+    """Columns of encoded media (JPEG, PNG): stored without compression or dictionary, since
+    both only cost time on bytes that are already compressed."""
+    import pyarrow as pa
+
+    return {path for path, t in _leaves(schema) if pa.types.is_binary(t)}
+
+
 def _owned(name: str) -> bool:
     """Whether a directory entry is one the shard store writes."""
     return (
@@ -277,7 +307,13 @@ class ShardWriter:
             name = FILE_TEMPLATE.format(worker=self.worker, index=self._file_index)
         self._tmp_path = self.directory / f".{name}.tmp"
         self._sink = pa.OSFile(str(self._tmp_path), "wb")
-        self._writer = pq.ParquetWriter(self._sink, self.schema, compression=self.compression)
+        media = binary_leaf_paths(self.schema)
+        self._writer = pq.ParquetWriter(
+            self._sink, self.schema,
+            compression={path: "NONE" if path in media else self.compression
+                         for path in leaf_paths(self.schema)},
+            use_dictionary=[p for p in leaf_paths(self.schema) if p not in media],
+        )
         self._file_rows = 0
 
     def _flush(self) -> None:

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import multiprocessing
 import os
+import sys
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
@@ -29,6 +31,20 @@ def default_workers() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def _single_threaded_worker() -> None:
+    """Each worker is one core's worth of work: libraries it loads use one thread, so the pool
+    never oversubscribes the machine (busy-waiting BLAS threads make that very slow)."""
+    for name in THREAD_VARIABLES:
+        os.environ.setdefault(name, "1")
+    if "cv2" in sys.modules:
+        sys.modules["cv2"].setNumThreads(1)
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(1)
+
+
 def run_local(
     stage: Stage,
     directory: str | Path,
@@ -45,7 +61,8 @@ def run_local(
 ) -> StageResult:
     """Run every task of ``stage`` into the shard set at ``directory`` and write its manifest.
 
-    ``workers=1`` runs in this process (no pickling, easy to debug); more uses a process pool.
+    ``workers=1`` runs in this process (no pickling, easy to debug); more uses a pool of fresh
+    ``forkserver`` processes (never forks of a process that may hold a loaded model).
     With ``resume`` the completed tasks of an unfinished run are kept and skipped; with a
     ``run_key`` (a hash of everything that decides the output) an unfinished run of the same
     key resumes by itself, so rerunning the same command finishes the job. ``progress`` is
@@ -69,7 +86,9 @@ def run_local(
             if progress is not None:
                 progress(1)
     else:
-        with ProcessPoolExecutor(max_workers=min(workers, len(todo))) as pool:
+        context = multiprocessing.get_context("forkserver")
+        with ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=context,
+                                 initializer=_single_threaded_worker) as pool:
             futures = [pool.submit(run_task, stage, index, directory) for index in todo]
             for future in as_completed(futures):
                 future.result()
