@@ -2,7 +2,6 @@ import json
 
 import numpy as np
 import pytest
-from annotate_helpers import calls
 
 from ovla_data.annotate import AnnotateError, DecisionRules, annotate, choose_detector, decide
 from ovla_data.capture.sim.images import capture_sim_images
@@ -13,6 +12,8 @@ from ovla_data.eval import EvalError, evaluate, write_report
 from ovla_data.records import AnnotatedImage
 from ovla_data.shards import ShardReader, ShardWriter
 from ovla_data.validate import validate_shard_set
+
+from annotate_helpers import calls
 
 
 @pytest.fixture(scope="module")
