@@ -21,14 +21,16 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def timed_annotate(captures: Path, out: Path, detector: str, options: dict, batch: int):
+    """(rows, wall s, s inside the per-row-group tasks, s inside ``detect``) of one run."""
     from ovla_data import annotate as annotate_module
     from ovla_data.annotate import annotate
 
     spent = {"detect": 0.0}
-    original = annotate_module.AnnotateStage.detect
+    original_build = annotate_module.DetectorSpec.build
 
-    def detect(self, det, cache, rows):
-        inner = det.detect
+    def build(spec):
+        built = original_build(spec)
+        inner = built.detect
 
         def timed(requests):
             start = time.perf_counter()
@@ -37,21 +39,33 @@ def timed_annotate(captures: Path, out: Path, detector: str, options: dict, batc
             finally:
                 spent["detect"] += time.perf_counter() - start
 
-        det.detect = timed
-        try:
-            return original(self, det, cache, rows)
-        finally:
-            det.detect = inner
+        built.detect = timed
+        return built
 
-    annotate_module.AnnotateStage.detect = detect
+    from ovla_data.engines import local
+
+    original_task = local.run_task
+
+    def run_task(*args, **kwargs):
+        start = time.perf_counter()
+        try:
+            return original_task(*args, **kwargs)
+        finally:
+            spent["tasks"] += time.perf_counter() - start
+
+    spent["tasks"] = 0.0
+    annotate_module.DetectorSpec.build = build
+    local.run_task = run_task
+    annotate_module._WORKER.clear()
     try:
         start = time.perf_counter()
         summary = annotate(captures, out, detector=detector, options=options, batch_size=batch,
                            use_cache=False, workers=1)
         wall = time.perf_counter() - start
     finally:
-        annotate_module.AnnotateStage.detect = original
-    return summary.rows, wall, spent["detect"]
+        annotate_module.DetectorSpec.build = original_build
+        local.run_task = original_task
+    return summary.rows, wall, spent["tasks"], spent["detect"]
 
 
 def main() -> None:
@@ -71,8 +85,8 @@ def main() -> None:
     capture_sim_images(captures, rig, images_per_object=per_object, size=(width, height),
                        workers=1)
     print(f"{per_object * len(rig.objects)} sim captures at {width}x{height}, one worker")
-    print(f"{'backend':<26}{'batch':>6}{'images/s':>10}{'detect s':>10}{'wall s':>8}"
-          f"{'outside':>9}")
+    print(f"{'backend':<22}{'batch':>6}{'images/s':>10}{'wall s':>8}{'setup s':>9}"
+          f"{'tasks s':>9}{'detect s':>10}{'outside detect, in tasks':>26}")
     runs = [("border", {}, 8)]
     try:
         sys.path.insert(0, str(ROOT / "tests"))
@@ -83,10 +97,13 @@ def main() -> None:
     except ImportError as err:
         print(f"(transformers runs skipped: {err}; install the hf extra)")
     for k, (name, options, batch) in enumerate(runs):
-        rows, wall, inside = timed_annotate(captures, work / f"out-{k}", name, options, batch)
+        rows, wall, tasks, inside = timed_annotate(captures, work / f"out-{k}", name, options,
+                                                   batch)
         label = "tiny OWLv2 (random)" if name == "transformers" else name
-        print(f"{label:<26}{batch:>6}{rows / wall:>10.1f}{inside:>10.2f}{wall:>8.2f}"
-              f"{(wall - inside) / wall:>9.1%}")
+        print(f"{label:<22}{batch:>6}{rows / wall:>10.1f}{wall:>8.2f}{wall - tasks:>9.2f}"
+              f"{tasks:>9.2f}{inside:>10.2f}{(tasks - inside) / tasks:>26.1%}")
+    print("setup: reading the input manifest, building the detector (loading weights), "
+          "writing the manifest and the summary; it does not grow with the rows.")
 
 
 if __name__ == "__main__":

@@ -43,7 +43,7 @@ def annotate(
 
     Rerun the same command after a crash: it finishes only the unfinished row groups.
     """
-    from ovla_data.annotate import AnnotateError
+    from ovla_data.annotate import AnnotateError, group_tasks
     from ovla_data.annotate import annotate as run_annotate
     from ovla_data.shards import ShardReader
 
@@ -57,7 +57,7 @@ def annotate(
             raise AnnotateError("--options must be a JSON object")
     if allow_download:
         extra["allow_download"] = True
-    tasks = len(ShardReader(captures).row_groups())
+    tasks = len(group_tasks(ShardReader(captures)))
     with progress_bar("annotating", tasks) as advance:
         summary = run_annotate(
             captures, out, detector=detector, model=model, options=extra, threshold=threshold,

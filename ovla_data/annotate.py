@@ -4,9 +4,10 @@ Each row gets its top-K candidates for its object's name, the chosen box with ``
 provenance, and a status: ``auto`` when the rules accept it (score >= ``auto_accept``, one clear
 winner, a sane size, not touching the border) or ``needs_review`` with the reasons. Detections
 are cached by (image hash, prompt, backend, model id and revision, detector settings), so a
-rerun with another ``auto_accept`` costs no detector call. One task per input row group, run by
-an engine: a killed run reruns only its unfinished row groups. Human decisions live in the
-review's corrections log, never here, so re-annotating cannot overwrite them.
+rerun with another ``auto_accept`` costs no detector call. One task per run of input row groups
+(at least 64 rows), run by an engine: a killed run reruns only its unfinished tasks. Human
+decisions live in the review's corrections log, never here, so re-annotating cannot overwrite
+them.
 """
 
 from __future__ import annotations
@@ -163,8 +164,27 @@ def decode_rgb(data: bytes) -> np.ndarray:
 
 @dataclass(frozen=True)
 class AnnotateTask:
-    file_index: int
-    row_group: int
+    """Consecutive input row groups, as (file index, row group) pairs."""
+
+    groups: tuple[tuple[int, int], ...]
+
+
+ROWS_PER_TASK = 64
+
+
+def group_tasks(reader: ShardReader, rows_per_task: int = ROWS_PER_TASK) -> list[AnnotateTask]:
+    """Tasks of consecutive row groups holding at least ``rows_per_task`` rows each (small
+    input files are merged, so decoding can run ahead of detection within a task)."""
+    tasks, current, count = [], [], 0
+    for span in reader.row_groups():
+        current.append((span.file_index, span.row_group))
+        count += span.rows
+        if count >= rows_per_task:
+            tasks.append(AnnotateTask(tuple(current)))
+            current, count = [], 0
+    if current:
+        tasks.append(AnnotateTask(tuple(current)))
+    return tasks
 
 
 @dataclass(frozen=True)
@@ -180,34 +200,48 @@ class AnnotateStage:
     cache_dir: str | None = None
 
     def __call__(self, task: AnnotateTask) -> Iterator[AnnotatedImage]:
+        from concurrent.futures import ThreadPoolExecutor
+
         reader = _worker_reader(self.input_dir)
-        rows = reader.read_row_group(task.file_index, task.row_group).to_pylist()
+        rows = [row for file_index, group in task.groups
+                for row in reader.read_row_group(file_index, group).to_pylist()]
         detector = _worker_detector(self.detector)
         cache = DetectionCache(self.cache_dir, detector) if self.cache_dir else None
         captured = set(CapturedImage.model_fields)
-        for start in range(0, len(rows), self.batch_size):
-            batch = [{k: v for k, v in row.items() if k in captured}
-                     for row in rows[start:start + self.batch_size]]
-            for row, found in zip(batch, self.detect(detector, cache, batch), strict=True):
-                yield self.annotate_row(CapturedImage.model_validate(row), found, detector)
+        batches = [[{k: v for k, v in row.items() if k in captured}
+                    for row in rows[start:start + self.batch_size]]
+                   for start in range(0, len(rows), self.batch_size)]
+        if not batches:
+            return
+        with ThreadPoolExecutor(max_workers=1) as prefetch:
+            upcoming = prefetch.submit(self.prepare, cache, batches[0])
+            for k, batch in enumerate(batches):
+                prepared = upcoming.result()
+                if k + 1 < len(batches):
+                    upcoming = prefetch.submit(self.prepare, cache, batches[k + 1])
+                found = self.complete(detector, cache, prepared)
+                for row, detections in zip(batch, found, strict=True):
+                    yield self.annotate_row(CapturedImage.model_validate(row), detections,
+                                            detector)
 
-    def detect(self, detector: Detector, cache: DetectionCache | None,
-               rows: Sequence[dict]) -> list[Detections]:
-        results: list[Detections | None] = [None] * len(rows)
+    def prepare(self, cache: DetectionCache | None, rows: Sequence[dict]):
+        """Cache look-ups and image decoding for one batch (runs ahead in a thread, so the
+        next batch decodes while this one is detected)."""
         keys = [cache.key(r["image"]["bytes"], (r["object"],)) if cache else "" for r in rows]
-        missing = []
-        for i, key in enumerate(keys):
-            hit = cache.get(key) if cache else None
-            if hit is None:
-                missing.append(i)
-            else:
-                results[i] = hit
-        if missing:
-            requests = [DetectionRequest(decode_rgb(rows[i]["image"]["bytes"]),
-                                         (rows[i]["object"],),
-                                         {"sample_id": rows[i]["sample_id"],
-                                          "truth": rows[i].get("truth")})
-                        for i in missing]
+        results = [cache.get(key) if cache else None for key in keys]
+        requests = [
+            DetectionRequest(decode_rgb(rows[i]["image"]["bytes"]), (rows[i]["object"],),
+                             {"sample_id": rows[i]["sample_id"], "truth": rows[i].get("truth")})
+            for i, hit in enumerate(results) if hit is None
+        ]
+        return keys, results, requests
+
+    def complete(self, detector: Detector, cache: DetectionCache | None,
+                 prepared) -> list[Detections]:
+        """Detect the images the cache did not answer, and remember the answers."""
+        keys, results, requests = prepared
+        missing = [i for i, hit in enumerate(results) if hit is None]
+        if requests:
             answers = detector.detect(requests)
             if len(answers) != len(requests):
                 raise DetectorError(f"{detector.name} answered {len(answers)} of "
@@ -216,7 +250,7 @@ class AnnotateStage:
                 results[i] = answer
                 if cache:
                     cache.put(keys[i], answer)
-        return results  # type: ignore[return-value]
+        return results
 
     def annotate_row(self, row: CapturedImage, found: Detections,
                      detector: Detector) -> AnnotatedImage:
@@ -277,6 +311,7 @@ def annotate(
     top_k: int = 5,
     auto_accept: float = 0.5,
     batch_size: int = 8,
+    rows_per_task: int = ROWS_PER_TASK,
     cache_dir: str | Path | None = None,
     use_cache: bool = True,
     workers: int | None = None,
@@ -286,11 +321,11 @@ def annotate(
 ) -> AnnotateSummary:
     """Annotate the image shard set ``captures`` into ``out`` (an AnnotatedImage shard set).
 
-    Rerunning the same command after a crash finishes only the unfinished row groups and gives
-    the same output as an uninterrupted run.
+    Rerunning the same command after a crash finishes only the unfinished tasks (runs of at
+    least ``rows_per_task`` rows) and gives the same output as an uninterrupted run.
     """
-    if top_k < 1 or batch_size < 1:
-        raise AnnotateError("top-k and batch size must be at least 1")
+    if top_k < 1 or batch_size < 1 or rows_per_task < 1:
+        raise AnnotateError("top-k, batch size and rows per task must be at least 1")
     reader = ShardReader(captures)
     if reader.kind != "image":
         raise AnnotateError(f"{captures} holds {reader.kind} rows; annotate reads image "
@@ -308,7 +343,7 @@ def annotate(
     cache = str(cache_dir or default_cache_dir()) if use_cache else None
     stage_fn = AnnotateStage(str(Path(captures).resolve()), spec, rules, top_k, threshold,
                              batch_size, cache)
-    tasks = [AnnotateTask(s.file_index, s.row_group) for s in reader.row_groups()]
+    tasks = group_tasks(reader, rows_per_task)
     run_key = hashlib.sha256(json.dumps(
         [reader.manifest_sha256(), spec.name, spec.options, asdict(rules), top_k, threshold],
         sort_keys=True, default=str).encode()).hexdigest()

@@ -92,15 +92,17 @@ def test_a_killed_run_resumes_to_the_same_output(captures, tmp_path, counting):
     out = tmp_path / "resumed"
     with pytest.raises(RuntimeError, match="killed"):
         annotate(captures, out, detector="counting", options=options, use_cache=False,
-                 workers=1)
+                 workers=1, rows_per_task=5)
     done_before = len(calls(counting))
     flag.unlink()
-    annotate(captures, out, detector="counting", options=options, use_cache=False, workers=1)
+    annotate(captures, out, detector="counting", options=options, use_cache=False, workers=1,
+             rows_per_task=5)
     rerun = calls(counting)[done_before:]
     groups = reader.row_groups()
     assert len(rerun) == groups[-1].rows < 12, "only the unfinished row group ran again"
     clean = tmp_path / "clean"
-    annotate(captures, clean, detector="counting", options=options, use_cache=False, workers=1)
+    annotate(captures, clean, detector="counting", options=options, use_cache=False, workers=1,
+             rows_per_task=5)
     assert _parquet(out) == _parquet(clean)
 
 
