@@ -16,10 +16,14 @@ def annotate(
     detector: str = typer.Option("auto", "--detector", "-d",
                                  help="auto, border, transformers, dinox, exemplar, sim-gt, "
                                       "fixed (auto: dinox with DDS_CLOUDAPI_TOKEN, else a "
-                                      "local --model, else border)."),
+                                      "local --model, else exemplar with --exemplars, else "
+                                      "border)."),
     model: str | None = typer.Option(None, "--model", "-m",
                                      help="Local model directory or hub id (transformers), or "
                                           "the JSON file of the fixed detector."),
+    exemplars: Path | None = typer.Option(None, "--exemplars",
+                                          help="A reviewed shard set whose accepted boxes the "
+                                               "exemplar detector matches (auto picks it)."),
     options: str | None = typer.Option(None, "--options",
                                        help='Detector options as JSON: {"device": "cpu"}.'),
     threshold: float = typer.Option(0.1, "--threshold", help="Lowest candidate score kept."),
@@ -60,7 +64,8 @@ def annotate(
     tasks = len(group_tasks(ShardReader(captures)))
     with progress_bar("annotating", tasks) as advance:
         summary = run_annotate(
-            captures, out, detector=detector, model=model, options=extra, threshold=threshold,
+            captures, out, detector=detector, model=model, options=extra, exemplars=exemplars,
+            threshold=threshold,
             top_k=top_k, auto_accept=auto_accept, batch_size=batch_size, cache_dir=cache_dir,
             use_cache=not no_cache, workers=workers, overwrite=overwrite, progress=advance)
     typer.echo(f"detector: {summary.detector}")

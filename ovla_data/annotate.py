@@ -279,14 +279,17 @@ class AnnotateStage:
         )
 
 
-def choose_detector(name: str, model: str | None) -> str:
-    """Resolve ``auto``: dinox with a token, a local transformers model, else border."""
+def choose_detector(name: str, model: str | None, exemplars: str | Path | None = None) -> str:
+    """Resolve ``auto``: dinox with a token, a local transformers model, exemplar matching when
+    reviewed crops are given, else border."""
     if name != "auto":
         return name
     if os.environ.get("DDS_CLOUDAPI_TOKEN"):
         return "dinox"
     if model and Path(model).is_dir():
         return "transformers"
+    if exemplars is not None:
+        return "exemplar"
     return "border"
 
 
@@ -307,6 +310,7 @@ def annotate(
     detector: str = "auto",
     model: str | None = None,
     options: dict[str, Any] | None = None,
+    exemplars: str | Path | None = None,
     threshold: float = 0.1,
     top_k: int = 5,
     auto_accept: float = 0.5,
@@ -331,10 +335,12 @@ def annotate(
         raise AnnotateError(f"{captures} holds {reader.kind} rows; annotate reads image "
                             "captures (robot episodes arrive with the robot annotator)")
     check_output(out, overwrite=overwrite)
-    name = choose_detector(detector, model)
+    name = choose_detector(detector, model, exemplars)
     opts = dict(options or {})
     if model:
         opts.setdefault("model", model)
+    if exemplars is not None:
+        opts.setdefault("exemplars", str(Path(exemplars).resolve()))
     if name in ("transformers", "dinox"):
         opts.setdefault("threshold", threshold)
     spec = DetectorSpec(name, opts)
