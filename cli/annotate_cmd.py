@@ -31,6 +31,14 @@ def annotate(
     auto_accept: float = typer.Option(0.5, "--auto-accept",
                                       help="Lowest top score accepted without review."),
     batch_size: int = typer.Option(8, "--batch-size", help="Images per detector call."),
+    camera: str | None = typer.Option(None, "--camera",
+                                      help="Robot steps: the camera to box the target in "
+                                           "(default: the set's annotated camera)."),
+    keyframes: str = typer.Option("every:10", "--keyframes",
+                                  help="Robot steps: detect on every:K steps or the first only "
+                                       "(plus the last, and bisected where the box jumps)."),
+    propagate: str = typer.Option("interpolate", "--propagate",
+                                  help="Robot steps between keyframes: interpolate or carry."),
     cache_dir: Path | None = typer.Option(None, "--cache-dir",
                                           help="Detection cache (default $OVLA_CACHE_DIR or "
                                                "~/.cache/ovla-data)."),
@@ -41,9 +49,11 @@ def annotate(
                                        help="Processes (default: one per core)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing shard set."),
 ) -> None:
-    """Run a detector over captures: top-K candidates, a chosen box and a review status.
+    """Run a detector over captures or robot steps: candidates, a chosen box, a review status.
 
     Example: ovla-data annotate data/sim-images --out data/sim-annotated --detector border
+
+    Example: ovla-data annotate data/robot --out data/robot-annotated --keyframes every:5
 
     Rerun the same command after a crash: it finishes only the unfinished row groups.
     """
@@ -61,11 +71,21 @@ def annotate(
             raise AnnotateError("--options must be a JSON object")
     if allow_download:
         extra["allow_download"] = True
-    tasks = len(group_tasks(ShardReader(captures)))
+    if propagate not in ("interpolate", "carry"):
+        raise AnnotateError(f"--propagate must be interpolate or carry, got {propagate!r}")
+    reader = ShardReader(captures)
+    if reader.kind == "robot_step":
+        from ovla_data.annotate_robot import KeyframePolicy, episode_tasks
+
+        KeyframePolicy.parse(keyframes)
+        tasks = len(episode_tasks(reader))
+    else:
+        tasks = len(group_tasks(reader))
     with progress_bar("annotating", tasks) as advance:
         summary = run_annotate(
             captures, out, detector=detector, model=model, options=extra, exemplars=exemplars,
-            threshold=threshold,
+            threshold=threshold, camera=camera, keyframes=keyframes,
+            interpolate=propagate == "interpolate",
             top_k=top_k, auto_accept=auto_accept, batch_size=batch_size, cache_dir=cache_dir,
             use_cache=not no_cache, workers=workers, overwrite=overwrite, progress=advance)
     typer.echo(f"detector: {summary.detector}")

@@ -25,7 +25,14 @@ import numpy as np
 from ovla_data.detect.base import DetectionRequest, Detections, Detector, DetectorError
 from ovla_data.engines import Stage, StageResult, run_local
 from ovla_data.errors import OvlaError
-from ovla_data.records import AnnotatedImage, Box, Candidate, CapturedImage, Provenance
+from ovla_data.records import (
+    AnnotatedImage,
+    AnnotatedRobotStep,
+    Box,
+    Candidate,
+    CapturedImage,
+    Provenance,
+)
 from ovla_data.shards import ShardReader, check_output, write_atomic
 
 
@@ -316,6 +323,9 @@ def annotate(
     auto_accept: float = 0.5,
     batch_size: int = 8,
     rows_per_task: int = ROWS_PER_TASK,
+    camera: str | None = None,
+    keyframes: str = "every:10",
+    interpolate: bool = True,
     cache_dir: str | Path | None = None,
     use_cache: bool = True,
     workers: int | None = None,
@@ -323,7 +333,11 @@ def annotate(
     command: str | None = None,
     progress: Callable[[int], None] | None = None,
 ) -> AnnotateSummary:
-    """Annotate the image shard set ``captures`` into ``out`` (an AnnotatedImage shard set).
+    """Annotate the shard set ``captures`` into ``out``.
+
+    Image captures give AnnotatedImage rows; robot steps give AnnotatedRobotStep rows, boxed in
+    ``camera`` (default: the set's annotated camera) on ``keyframes`` (``every:K`` or
+    ``first``) and propagated between them (see ``ovla_data.annotate_robot``).
 
     Rerunning the same command after a crash finishes only the unfinished tasks (runs of at
     least ``rows_per_task`` rows) and gives the same output as an uninterrupted run.
@@ -331,9 +345,9 @@ def annotate(
     if top_k < 1 or batch_size < 1 or rows_per_task < 1:
         raise AnnotateError("top-k, batch size and rows per task must be at least 1")
     reader = ShardReader(captures)
-    if reader.kind != "image":
+    if reader.kind not in ("image", "robot_step"):
         raise AnnotateError(f"{captures} holds {reader.kind} rows; annotate reads image "
-                            "captures (robot episodes arrive with the robot annotator)")
+                            "captures or robot steps")
     check_output(out, overwrite=overwrite)
     name = choose_detector(detector, model, exemplars)
     opts = dict(options or {})
@@ -347,17 +361,30 @@ def annotate(
     _worker_detector(spec)  # fail fast on a bad model, token or option; reused in-process
     rules = DecisionRules(auto_accept=auto_accept)
     cache = str(cache_dir or default_cache_dir()) if use_cache else None
-    stage_fn = AnnotateStage(str(Path(captures).resolve()), spec, rules, top_k, threshold,
-                             batch_size, cache)
-    tasks = group_tasks(reader, rows_per_task)
-    run_key = hashlib.sha256(json.dumps(
-        [reader.manifest_sha256(), spec.name, spec.options, asdict(rules), top_k, threshold],
-        sort_keys=True, default=str).encode()).hexdigest()
+    source = str(Path(captures).resolve())
     info = {"detector": name, "detector_options": {k: str(v) for k, v in opts.items()},
             "threshold": threshold, "top_k": top_k, "rules": asdict(rules)}
-    result = run_local(Stage(tasks, stage_fn, AnnotatedImage), out, workers=workers,
-                       overwrite=overwrite, run_key=run_key, parents=[reader.as_parent()],
-                       command=command, info=info, progress=progress)
+    if reader.kind == "robot_step":
+        from ovla_data.annotate_robot import KeyframePolicy, RobotAnnotateStage, episode_tasks
+
+        policy = KeyframePolicy.parse(keyframes)
+        camera = camera or reader.manifest.info.get("annotated_camera")
+        stage_fn: Any = RobotAnnotateStage(source, spec, camera, policy, rules, top_k,
+                                           threshold, interpolate, cache)
+        stage = Stage(episode_tasks(reader), stage_fn, AnnotatedRobotStep)
+        info.update({key: reader.manifest.info[key] for key in ("cameras", "fps", "task")
+                     if key in reader.manifest.info})
+        info.update({"annotated_camera": camera, "keyframes": keyframes,
+                     "propagation": "interpolate" if interpolate else "carry"})
+    else:
+        stage_fn = AnnotateStage(source, spec, rules, top_k, threshold, batch_size, cache)
+        stage = Stage(group_tasks(reader, rows_per_task), stage_fn, AnnotatedImage)
+    run_key = hashlib.sha256(json.dumps(
+        [reader.manifest_sha256(), spec.name, spec.options, asdict(rules), top_k, threshold,
+         camera, keyframes, interpolate], sort_keys=True, default=str).encode()).hexdigest()
+    result = run_local(stage, out, workers=workers, overwrite=overwrite, run_key=run_key,
+                       parents=[reader.as_parent()], command=command, info=info,
+                       progress=progress)
     counts: dict[str, int] = {}
     statuses = {"auto": 0, "needs_review": 0}
     for row in ShardReader(out).iter_rows(columns=["status", "reasons"]):

@@ -35,14 +35,28 @@ THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"
 
 
 def _single_threaded_worker() -> None:
-    """Each worker is one core's worth of work: libraries it loads use one thread, so the pool
-    never oversubscribes the machine (busy-waiting BLAS threads make that very slow)."""
+    """Each worker is one core's worth of work: its libraries use one thread, so the pool never
+    oversubscribes the machine (BLAS threads that busy-wait for a core make that very slow).
+    Pools already started (OpenBLAS loaded by numpy in the forkserver) are limited through
+    threadpoolctl; libraries loaded later read the environment variables."""
+    from threadpoolctl import threadpool_limits
+
     for name in THREAD_VARIABLES:
         os.environ.setdefault(name, "1")
+    threadpool_limits(1)
     if "cv2" in sys.modules:
         sys.modules["cv2"].setNumThreads(1)
     if "torch" in sys.modules:
         sys.modules["torch"].set_num_threads(1)
+
+
+def _pool_context():
+    """``fork`` on Linux (no ``if __name__ == "__main__"`` guard needed in user scripts, and
+    workers share the parent's loaded modules, as PyTorch's DataLoader workers do); the
+    platform's default elsewhere."""
+    if sys.platform.startswith("linux"):
+        return multiprocessing.get_context("fork")
+    return multiprocessing.get_context()
 
 
 def run_local(
@@ -61,8 +75,8 @@ def run_local(
 ) -> StageResult:
     """Run every task of ``stage`` into the shard set at ``directory`` and write its manifest.
 
-    ``workers=1`` runs in this process (no pickling, easy to debug); more uses a pool of fresh
-    ``forkserver`` processes (never forks of a process that may hold a loaded model).
+    ``workers=1`` runs in this process (no pickling, easy to debug); more uses a process pool
+    whose workers run single-threaded (one core each).
     With ``resume`` the completed tasks of an unfinished run are kept and skipped; with a
     ``run_key`` (a hash of everything that decides the output) an unfinished run of the same
     key resumes by itself, so rerunning the same command finishes the job. ``progress`` is
@@ -86,7 +100,7 @@ def run_local(
             if progress is not None:
                 progress(1)
     else:
-        context = multiprocessing.get_context("forkserver")
+        context = _pool_context()
         with ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=context,
                                  initializer=_single_threaded_worker) as pool:
             futures = [pool.submit(run_task, stage, index, directory) for index in todo]
