@@ -7,6 +7,7 @@ from pathlib import Path
 
 import typer
 
+from ovla_data.cli import _engine
 from ovla_data.cli._progress import progress_bar
 
 
@@ -47,6 +48,9 @@ def annotate(
                                         help="Let transformers fetch --model from the hub."),
     workers: int | None = typer.Option(None, "--workers", "-j",
                                        help="Processes (default: one per core)."),
+    engine: str = _engine.ENGINE,
+    ray_address: str | None = _engine.RAY_ADDRESS,
+    concurrency: int | None = _engine.CONCURRENCY,
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing shard set."),
 ) -> None:
     """Run a detector over captures or robot steps: candidates, a chosen box, a review status.
@@ -87,7 +91,8 @@ def annotate(
             threshold=threshold, camera=camera, keyframes=keyframes,
             interpolate=propagate == "interpolate",
             top_k=top_k, auto_accept=auto_accept, batch_size=batch_size, cache_dir=cache_dir,
-            use_cache=not no_cache, workers=workers, overwrite=overwrite, progress=advance)
+            use_cache=not no_cache, workers=workers, overwrite=overwrite, progress=advance,
+            engine=_engine.engine_from(engine, workers, ray_address, concurrency))
     typer.echo(f"detector: {summary.detector}")
     typer.echo(f"wrote {summary.rows} rows to {out}: {summary.auto} auto-accepted, "
                f"{summary.needs_review} need review")

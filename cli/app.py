@@ -10,6 +10,7 @@ from ovla_data.cli import (
     capture,
     eval_cmd,
     inspect_cmd,
+    review_cmd,
     templates_cmd,
     validate_cmd,
 )
@@ -48,6 +49,7 @@ def root(
 app.add_typer(capture.app, name="capture")
 app.command("annotate")(annotate_cmd.annotate)
 app.command("eval")(eval_cmd.evaluate)
+app.command("review")(review_cmd.review)
 app.add_typer(templates_cmd.app, name="templates")
 app.command("inspect")(inspect_cmd.inspect)
 app.command("validate")(validate_cmd.validate)

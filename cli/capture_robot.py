@@ -9,6 +9,7 @@ from pathlib import Path
 import typer
 
 from ovla_data.capture.robot import capture_robot
+from ovla_data.cli import _engine
 from ovla_data.cli._progress import progress_bar
 
 FORMAT_CHOICES = ("auto", "lerobot", "hdf5", "video")
@@ -38,6 +39,9 @@ def robot(
                                          "the objects parsed from instructions."),
     workers: int | None = typer.Option(None, "--workers", "-j", min=1,
                                 help="Worker processes (default: one per core)."),
+    engine: str = _engine.ENGINE,
+    ray_address: str | None = _engine.RAY_ADDRESS,
+    concurrency: int | None = _engine.CONCURRENCY,
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing shard set."),
     strict: bool = typer.Option(False, "--strict",
                                 help="Stop at a broken episode instead of quarantining it."),
@@ -55,6 +59,7 @@ def robot(
         summary = capture_robot(
             dataset, out, cameras=_cameras(cameras), annotate_camera=annotate_camera,
             every=every, object_map=object_map, workers=workers, overwrite=overwrite,
+            engine=_engine.engine_from(engine, workers, ray_address, concurrency),
             strict=strict, format=None if format == "auto" else format,
             command=shlex.join(["ovla-data", *sys.argv[1:]]), progress=bar.advance,
             on_start=bar.start,

@@ -9,6 +9,7 @@ from pathlib import Path
 import typer
 
 from ovla_data.capture.sim.rig import ObjectSpec, RigError, load_rig
+from ovla_data.cli import _engine
 from ovla_data.cli._parsing import parse_size
 from ovla_data.cli._progress import progress_bar
 
@@ -42,6 +43,9 @@ def sim(
                                             help="Folder of images used as table surfaces."),
     workers: int | None = typer.Option(None, "--workers", "-j", help="Processes (default: "
                                                                      "one per core)."),
+    engine: str = _engine.ENGINE,
+    ray_address: str | None = _engine.RAY_ADDRESS,
+    concurrency: int | None = _engine.CONCURRENCY,
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing shard set."),
     resume: bool = typer.Option(False, "--resume", help="Keep the finished tasks of an "
                                                         "interrupted run."),
@@ -67,6 +71,7 @@ def sim(
     background_files = tuple(list_backgrounds(backgrounds))
     started = time.perf_counter()
     common = dict(seed=seed, size=resolution, backgrounds=background_files, workers=workers,
+                  engine=_engine.engine_from(engine, workers, ray_address, concurrency),
                   overwrite=overwrite, resume=resume)
     if episodes:
         with progress_bar("rendering episodes", episodes) as advance:

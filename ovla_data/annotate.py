@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from ovla_data.detect.base import DetectionRequest, Detections, Detector, DetectorError
-from ovla_data.engines import Stage, StageResult, run_local
+from ovla_data.engines import Stage, StageResult, run_stage
 from ovla_data.errors import OvlaError
 from ovla_data.records import (
     AnnotatedImage,
@@ -329,6 +329,7 @@ def annotate(
     cache_dir: str | Path | None = None,
     use_cache: bool = True,
     workers: int | None = None,
+    engine: Any = None,
     overwrite: bool = False,
     command: str | None = None,
     progress: Callable[[int], None] | None = None,
@@ -382,7 +383,8 @@ def annotate(
     run_key = hashlib.sha256(json.dumps(
         [reader.manifest_sha256(), spec.name, spec.options, asdict(rules), top_k, threshold,
          camera, keyframes, interpolate], sort_keys=True, default=str).encode()).hexdigest()
-    result = run_local(stage, out, workers=workers, overwrite=overwrite, run_key=run_key,
+    result = run_stage(stage, out, engine=engine, workers=workers,
+                       overwrite=overwrite, run_key=run_key,
                        parents=[reader.as_parent()], command=command, info=info,
                        progress=progress)
     counts: dict[str, int] = {}

@@ -7,6 +7,7 @@ import os
 import sys
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -50,13 +51,28 @@ def _single_threaded_worker() -> None:
         sys.modules["torch"].set_num_threads(1)
 
 
+@dataclass(frozen=True)
+class LocalEngine:
+    """One process per core (or ``workers``) on this machine."""
+
+    workers: int | None = None
+
+    def run(self, stage: Stage, directory: str | Path, **options: Any) -> StageResult:
+        return run_local(stage, directory, workers=self.workers, **options)
+
+
 def _pool_context():
-    """``fork`` on Linux (no ``if __name__ == "__main__"`` guard needed in user scripts, and
-    workers share the parent's loaded modules, as PyTorch's DataLoader workers do); the
-    platform's default elsewhere."""
-    if sys.platform.startswith("linux"):
+    """Fresh ``forkserver`` workers on Linux: a fork of a process that has rendered or detected
+    would inherit Embree's or torch's thread pools without their threads and can hang. Like any
+    multiprocessing code, a script that runs more than one worker needs the
+    ``if __name__ == "__main__":`` guard. Code given on stdin or ``-c`` (which a fresh process
+    cannot re-import) falls back to fork."""
+    if not sys.platform.startswith("linux"):
+        return multiprocessing.get_context()
+    main_path = getattr(sys.modules.get("__main__"), "__file__", None)
+    if main_path is not None and not os.path.exists(main_path):
         return multiprocessing.get_context("fork")
-    return multiprocessing.get_context()
+    return multiprocessing.get_context("forkserver")
 
 
 def run_local(
@@ -75,8 +91,8 @@ def run_local(
 ) -> StageResult:
     """Run every task of ``stage`` into the shard set at ``directory`` and write its manifest.
 
-    ``workers=1`` runs in this process (no pickling, easy to debug); more uses a process pool
-    whose workers run single-threaded (one core each).
+    ``workers=1`` runs in this process (no pickling, easy to debug); more uses a pool of fresh
+    single-threaded worker processes (one core each; see ``_pool_context``).
     With ``resume`` the completed tasks of an unfinished run are kept and skipped; with a
     ``run_key`` (a hash of everything that decides the output) an unfinished run of the same
     key resumes by itself, so rerunning the same command finishes the job. ``progress`` is

@@ -2,7 +2,7 @@
 
 ``capture_robot`` opens a dataset (LeRobot v3.0/v2.1, ACT/DexVLA HDF5, or sidecar videos and
 frame folders), chooses the cameras and the annotated camera, and runs one task per episode
-through ``ovla_data.engines.run_local``: ``capture_task`` reads the episode's kept steps
+through ``ovla_data.engines.run_stage``: ``capture_task`` reads the episode's kept steps
 (``every``-th frame), parses the instruction's target object and yields ``RobotStep`` rows, so
 a Ray engine can run the same function. Nothing here prints; heavy libraries load lazily.
 
@@ -402,6 +402,7 @@ def capture_robot(
     every: int = 1,
     object_map: str | Path | dict[str, str] | None = None,
     workers: int | None = None,
+    engine: Any = None,
     overwrite: bool = False,
     strict: bool = False,
     format: str | None = None,
@@ -423,7 +424,7 @@ def capture_robot(
         >>> summary = capture_robot("data/lerobot/pick_place", "data/robot-steps", every=5)
         >>> summary.episodes, summary.steps, summary.flagged_episodes
     """
-    from ovla_data.engines import Stage, run_local
+    from ovla_data.engines import Stage, run_stage
     from ovla_data.shards import prepare_output
 
     from .video import choose_decoder
@@ -486,8 +487,8 @@ def capture_robot(
                       process=capture_task, model=RobotStep)
         quarantine = [*source.quarantine, *(failed[i] for i in sorted(failed))]
         try:
-            result = run_local(stage, out, workers=workers, resume=attempt > 0,
-                               overwrite=False, command=command, info=info,
+            result = run_stage(stage, out, engine=engine, workers=workers,
+                               resume=attempt > 0, overwrite=False, command=command, info=info,
                                quarantine=quarantine, progress=counter.attempt(attempt))
             break
         except EpisodeError as err:

@@ -14,12 +14,13 @@ import math
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from ovla_data.capture.sim.images import BACKGROUND_COLORS, check_objects, target_truth
 from ovla_data.capture.sim.rig import Rig, RigError
-from ovla_data.engines import Stage, StageResult, run_local
+from ovla_data.engines import Stage, StageResult, run_stage
 from ovla_data.records import Image, RobotStep, make_sample_id
 from ovla_data.templates import parse_instruction, render_instruction
 
@@ -193,6 +194,7 @@ def capture_sim_episodes(
     size: tuple[int, int] | None = None,
     backgrounds: tuple[str, ...] = (),
     workers: int | None = None,
+    engine: Any = None,
     overwrite: bool = False,
     resume: bool = False,
     command: str | None = None,
@@ -226,5 +228,5 @@ def capture_sim_episodes(
         "state": ["x", "y", "z", "yaw", "gripper_opening"],
         "action": "next state minus state",
     }
-    return run_local(stage, out, workers=workers, overwrite=overwrite, resume=resume,
-                     command=command, info=info, progress=progress)
+    return run_stage(stage, out, engine=engine, workers=workers, overwrite=overwrite,
+                     resume=resume, command=command, info=info, progress=progress)

@@ -13,11 +13,12 @@ from __future__ import annotations
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from ovla_data.capture.sim.rig import Rig, RigError
-from ovla_data.engines import Stage, StageResult, run_local
+from ovla_data.engines import Stage, StageResult, run_stage
 from ovla_data.records import Box, CapturedImage, Image, SimTruth, make_sample_id
 from ovla_data.templates import check_object_name
 
@@ -145,6 +146,7 @@ def capture_sim_images(
     size: tuple[int, int] | None = None,
     backgrounds: Sequence[str] = (),
     workers: int | None = None,
+    engine: Any = None,
     overwrite: bool = False,
     resume: bool = False,
     command: str | None = None,
@@ -176,8 +178,8 @@ def capture_sim_images(
         "min_visibility": rig.placement.min_visibility,
         "visibility_policy": "redraw, then keep flagged low_visibility",
     }
-    return run_local(stage, out, workers=workers, overwrite=overwrite, resume=resume,
-                     command=command, info=info, progress=progress)
+    return run_stage(stage, out, engine=engine, workers=workers, overwrite=overwrite,
+                     resume=resume, command=command, info=info, progress=progress)
 
 
 def sim_image_tasks(rig: Rig, images_per_object: int) -> int:

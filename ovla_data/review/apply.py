@@ -1,0 +1,189 @@
+"""Apply the corrections log onto an annotated set: the REVIEWED shard set.
+
+Every row of the annotated set is written once, in order. A row with a final decision in the
+log gets the decided box with ``human`` provenance (the reviewer, the time, the model box it
+replaced, and the detector and prompt that proposed it) and a status: ``accepted`` when the
+decided box is the model's, ``corrected`` when it moved, ``not_visible`` (no box), or
+``rejected`` (left out, or kept with that status when ``keep_rejected``). Rows nobody decided
+keep their annotate status and model provenance. The log is matched by ``sample_id``, so it
+applies onto a re-annotated set just the same: re-annotating never overwrites a decision.
+
+REVIEWED is written under a temporary name beside it and swapped in by rename, so it is always
+either the previous complete set or the new one, never half written. A set that an earlier
+apply wrote is replaced without ``overwrite``; anything else needs it.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from ovla_data.records import AnnotatedRobotStep, Provenance, ReviewDecision
+from ovla_data.review.errors import ReviewError
+from ovla_data.review.log import read_decisions, resolve, same_box, summarize
+from ovla_data.review.queue import check_reviewable
+from ovla_data.shards import (
+    MANIFEST_NAME,
+    ShardReader,
+    ShardWriter,
+    check_output,
+    read_manifest,
+    sha256_file,
+)
+
+REVIEW_INFO_KEY = "review"
+"""The key of a REVIEWED set's manifest ``info`` that says review wrote it."""
+
+
+@dataclass
+class ApplySummary:
+    """What apply wrote: rows in and out, final statuses of the decided rows, how many rejected
+    rows were left out, log decisions whose sample is not in the set, rows still to review."""
+
+    out: Path
+    rows_in: int = 0
+    rows_out: int = 0
+    decided: int = 0
+    statuses: dict[str, int] = field(default_factory=dict)
+    excluded: int = 0
+    unmatched: int = 0
+    needs_review: int = 0
+
+
+def human_provenance(record, decision: ReviewDecision) -> Provenance:
+    """``human`` provenance for a decision on ``record``, keeping who proposed the box."""
+    model = record.provenance if record.provenance and record.provenance.source == "model" \
+        else None
+    score = None
+    if decision.box is not None:
+        score = next((c.score for c in record.candidates if same_box(c.box, decision.box)), None)
+    return Provenance(
+        source="human",
+        detector=model.detector if model else None,
+        model_id=model.model_id if model else None,
+        revision=model.revision if model else None,
+        prompt=(model.prompt if model else None) or record.object,
+        score=score,
+        threshold=model.threshold if model else None,
+        auto_accept=model.auto_accept if model else None,
+        reviewer=decision.reviewer,
+        decided_at=decision.decided_at,
+        replaced=decision.replaced if decision.replaced is not None else record.box,
+    )
+
+
+def decided_row(record, decision: ReviewDecision):
+    """``record`` with ``decision`` applied (status, box, provenance)."""
+    update: dict = {"provenance": human_provenance(record, decision)}
+    if decision.action in ("accept", "choose", "edit"):
+        if decision.box is None:
+            raise ReviewError(f"the {decision.action} decision on {decision.sample_id} has no "
+                              "box: fix that log line")
+        update["box"] = decision.box
+        update["status"] = "accepted" if same_box(decision.box, record.box) else "corrected"
+    elif decision.action == "not_visible":
+        update["box"] = None
+        update["status"] = "not_visible"
+        if isinstance(record, AnnotatedRobotStep):
+            update["box_origin"] = "none"
+    elif decision.action == "reject":
+        update["box"] = None
+        update["status"] = "rejected"
+        if decision.reason:
+            update["reasons"] = [*record.reasons, f"rejected: {decision.reason}"]
+    else:
+        raise ReviewError(f"cannot apply a {decision.action} decision")
+    return record.model_copy(update=update)
+
+
+def _is_review_output(out: Path) -> bool:
+    try:
+        manifest = read_manifest(out)
+    except Exception:
+        return False
+    return REVIEW_INFO_KEY in manifest.info
+
+
+def check_reviewed_output(annotated: str | Path, out: str | Path, *,
+                          overwrite: bool = False) -> None:
+    """Refuse an ``out`` that would clobber the input or a set review did not write."""
+    out, annotated = Path(out), Path(annotated)
+    if out.resolve() == annotated.resolve():
+        raise ReviewError(f"--out {out} is the annotated set itself: REVIEWED is a new set")
+    if out.is_dir() and (out / MANIFEST_NAME).is_file() and _is_review_output(out):
+        return
+    check_output(out, overwrite=overwrite)
+
+
+def _fsync_dir(directory: Path) -> None:
+    try:
+        fd = os.open(directory, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def apply_decisions(annotated: str | Path, log: str | Path | Mapping[str, ReviewDecision],
+                    out: str | Path, *, keep_rejected: bool = False, overwrite: bool = False,
+                    command: str | None = None) -> ApplySummary:
+    """Write REVIEWED at ``out``: ``annotated`` with the final decisions of ``log`` (a log
+    path, or final decisions by ``sample_id``)."""
+    out = Path(out)
+    check_reviewed_output(annotated, out, overwrite=overwrite)
+    reader = ShardReader(annotated)
+    check_reviewable(reader)
+    info: dict = {"keep_rejected": keep_rejected}
+    if isinstance(log, Mapping):
+        final = dict(log)
+        info.update(summarize(final.values()))
+    else:
+        decisions = read_decisions(log)
+        final = resolve(decisions).final
+        info.update(summarize(decisions), log=str(Path(log).resolve()))
+        if Path(log).is_file():
+            info["log_sha256"] = sha256_file(Path(log))
+    summary = ApplySummary(out=out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.review-tmp")
+    old = out.with_name(f".{out.name}.review-old")
+    for leftover in (tmp, old):
+        if leftover.exists():
+            shutil.rmtree(leftover)
+    seen: set[str] = set()
+    with ShardWriter(tmp, reader.model, parents=[reader.as_parent()], command=command,
+                     info={}) as writer:
+        for record in reader.iter_records():
+            summary.rows_in += 1
+            decision = final.get(record.sample_id)
+            if decision is not None:
+                seen.add(record.sample_id)
+                record = decided_row(record, decision)
+                summary.decided += 1
+                summary.statuses[record.status] = summary.statuses.get(record.status, 0) + 1
+                if record.status == "rejected" and not keep_rejected:
+                    summary.excluded += 1
+                    continue
+            elif record.status == "needs_review":
+                summary.needs_review += 1
+            writer.write(record)
+            summary.rows_out += 1
+        summary.unmatched = len(set(final) - seen)
+        info.update(statuses=dict(sorted(summary.statuses.items())),
+                    excluded=summary.excluded, unmatched=summary.unmatched,
+                    needs_review=summary.needs_review)
+        writer.info = {REVIEW_INFO_KEY: info}
+    if out.exists():
+        out.rename(old)
+    tmp.rename(out)
+    _fsync_dir(out.parent)
+    if old.exists():
+        shutil.rmtree(old)
+    return summary

@@ -1,0 +1,301 @@
+"""The review queue: which annotated rows a person looks at, in which order, and spot checks.
+
+By default the queue is the ``needs_review`` rows, lowest confidence first (a row without a
+detection has no confidence and comes first; ties keep the set's order). ``--queue all``,
+``low-score`` (the top score under ``score_below``) and ``object=NAME`` pick other rows; object,
+source and reason filters narrow any of them. ``sample_accepted`` adds that share of the
+auto-accepted rows, drawn with ``seed`` and mixed in at drawn places, so the reviewer cannot
+tell them apart: the guard against agreeing with the model by habit.
+
+The queue is built from a column projection (no image bytes); a sample's images are read when
+it is shown (``load_sample``), one row group at a time, and ``Prefetcher`` reads the next one
+while the person decides. Robot steps are reviewed in their annotated camera; the other cameras
+come along as extra views (the episode's keyframes are another issue's: ``QueueItem`` carries
+the episode and frame so a keyframe view can be added without changing the queue).
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from collections.abc import Callable, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from ovla_data.records import AnnotatedImage, AnnotatedRobotStep, Box, Candidate
+from ovla_data.review.errors import ReviewError
+from ovla_data.shards import ShardReader
+
+QUEUE_MODES = ("needs-review", "all", "low-score", "object=NAME")
+
+
+@dataclass(frozen=True)
+class QueueSpec:
+    """Which rows to review. ``mode`` is one of ``QUEUE_MODES``; empty filters pass all."""
+
+    mode: str = "needs-review"
+    objects: tuple[str, ...] = ()
+    sources: tuple[str, ...] = ()
+    reasons: tuple[str, ...] = ()
+    score_below: float = 0.5
+    sample_accepted: float = 0.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        mode = self.mode.replace("_", "-")
+        object.__setattr__(self, "mode", mode)
+        if mode not in ("needs-review", "all", "low-score") and not (
+                mode.startswith("object=") and len(mode) > len("object=")):
+            raise ReviewError(f"unknown queue {self.mode!r}: use one of {', '.join(QUEUE_MODES)}")
+        if not 0.0 <= self.sample_accepted <= 1.0:
+            raise ReviewError(f"--sample-accepted must be a share in [0, 1], got "
+                              f"{self.sample_accepted}")
+        if not 0.0 <= self.score_below <= 1.0:
+            raise ReviewError(f"--score-below must be a score in [0, 1], got {self.score_below}")
+
+
+@dataclass(frozen=True)
+class QueueItem:
+    """One row to review: where it is (global row index) and what ranks and filters it."""
+
+    index: int
+    sample_id: str
+    object: str | None
+    source: str
+    camera: str | None
+    status: str
+    reasons: tuple[str, ...]
+    score: float | None
+    spot_check: bool = False
+    episode_id: str | None = None
+    frame_index: int | None = None
+
+
+def _score(row: dict) -> float | None:
+    provenance = row.get("provenance")
+    if provenance and provenance.get("score") is not None:
+        return float(provenance["score"])
+    candidates = row.get("candidates") or []
+    return max((float(c["score"]) for c in candidates), default=None)
+
+
+def _is_robot(reader: ShardReader) -> bool:
+    return reader.model is AnnotatedRobotStep
+
+
+def check_reviewable(reader: ShardReader) -> None:
+    """Refuse sets that annotate has not been run on (no candidates, boxes or statuses)."""
+    if reader.model not in (AnnotatedImage, AnnotatedRobotStep):
+        raise ReviewError(
+            f"{reader.directory} holds {reader.manifest.row_model} rows; review reads an "
+            "annotated set (run ovla-data annotate first)")
+
+
+def read_items(reader: ShardReader) -> list[QueueItem]:
+    """Every row of an annotated set as a queue item (no image bytes are read)."""
+    check_reviewable(reader)
+    robot = _is_robot(reader)
+    columns = ["sample_id", "object", "status", "reasons", "candidates", "provenance"]
+    columns += ["dataset", "annotated_camera", "episode_id", "frame_index"] if robot else [
+        "source", "camera"]
+    items = []
+    for index, row in enumerate(reader.iter_rows(columns=columns)):
+        items.append(QueueItem(
+            index=index,
+            sample_id=row["sample_id"],
+            object=row["object"],
+            source=row["dataset"] if robot else row["source"],
+            camera=row["annotated_camera"] if robot else row["camera"],
+            status=row["status"],
+            reasons=tuple(row["reasons"] or ()),
+            score=_score(row),
+            episode_id=row.get("episode_id"),
+            frame_index=row.get("frame_index"),
+        ))
+    return items
+
+
+def _passes(item: QueueItem, spec: QueueSpec, *, reasons: bool = True) -> bool:
+    if spec.objects and item.object not in spec.objects:
+        return False
+    if spec.sources and item.source not in spec.sources:
+        return False
+    if reasons and spec.reasons and not set(item.reasons) & set(spec.reasons):
+        return False
+    return True
+
+
+def _selected(item: QueueItem, spec: QueueSpec) -> bool:
+    if spec.mode == "needs-review":
+        return item.status == "needs_review"
+    if spec.mode == "low-score":
+        return item.score is None or item.score < spec.score_below
+    if spec.mode.startswith("object="):
+        return item.object == spec.mode.removeprefix("object=")
+    return True
+
+
+def select(items: Sequence[QueueItem], spec: QueueSpec) -> list[QueueItem]:
+    """The queue for ``spec``: selected rows lowest score first, spot checks mixed in."""
+    chosen = [it for it in items if _selected(it, spec) and _passes(it, spec)]
+    chosen.sort(key=lambda it: (-1.0 if it.score is None else it.score, it.index))
+    if spec.sample_accepted <= 0:
+        return chosen
+    taken = {it.index for it in chosen}
+    pool = [it for it in items if it.status == "auto" and it.index not in taken
+            and _passes(it, spec, reasons=False)]
+    if not pool:
+        return chosen
+    count = min(len(pool), max(1, round(spec.sample_accepted * len(pool))))
+    rng = np.random.default_rng([spec.seed, 7])
+    picks = sorted(rng.choice(len(pool), count, replace=False).tolist())
+    spots = [replace(pool[k], spot_check=True) for k in picks]
+    places = sorted(rng.integers(0, len(chosen) + 1, count).tolist())
+    queue: list[QueueItem] = []
+    start = 0
+    for place, spot in zip(places, rng.permutation(len(spots)).tolist(), strict=True):
+        queue.extend(chosen[start:place])
+        queue.append(spots[spot])
+        start = place
+    queue.extend(chosen[start:])
+    return queue
+
+
+def build_queue(reader: ShardReader, spec: QueueSpec) -> list[QueueItem]:
+    """The review queue of an annotated set (deterministic for a set, ``spec`` and seed)."""
+    return select(read_items(reader), spec)
+
+
+@dataclass(frozen=True)
+class View:
+    """One encoded camera image of a sample, as stored (JPEG or PNG bytes)."""
+
+    name: str
+    data: bytes
+    width: int
+    height: int
+
+
+@dataclass(frozen=True)
+class ReviewSample:
+    """A queue item with its row: the views, the candidates and the model's box.
+
+    ``annotated`` names the view the boxes are on; ``truth`` is the sim's exact visible box
+    when the row has ground truth (``has_truth``; None then means the object is not visible).
+    """
+
+    item: QueueItem
+    position: int
+    record: AnnotatedImage | AnnotatedRobotStep
+    views: tuple[View, ...]
+    annotated: str
+    candidates: tuple[Candidate, ...]
+    model_box: Box | None
+    has_truth: bool = False
+    truth: Box | None = None
+    width: int = field(init=False)
+    height: int = field(init=False)
+
+    def __post_init__(self) -> None:
+        view = next(v for v in self.views if v.name == self.annotated)
+        object.__setattr__(self, "width", view.width)
+        object.__setattr__(self, "height", view.height)
+
+    @property
+    def sample_id(self) -> str:
+        return self.item.sample_id
+
+    @property
+    def is_robot(self) -> bool:
+        return isinstance(self.record, AnnotatedRobotStep)
+
+
+IMAGE_VIEW = "image"
+"""The view name of an image row (its camera, if any, is shown in the prompt)."""
+
+
+def sample_from_record(record: AnnotatedImage | AnnotatedRobotStep, item: QueueItem,
+                       position: int) -> ReviewSample:
+    if isinstance(record, AnnotatedRobotStep):
+        if record.annotated_camera is None:
+            raise ReviewError(f"robot step {record.sample_id} has no annotated camera to review")
+        views = tuple(View(name, image.bytes, w, h) for name, image, w, h in zip(
+            record.cameras, record.images, record.widths, record.heights, strict=True))
+        i = record.camera_index()
+        truth = record.truth[i] if record.truth else None
+        annotated = record.annotated_camera
+    else:
+        views = (View(IMAGE_VIEW, record.image.bytes, record.width, record.height),)
+        truth = record.truth
+        annotated = IMAGE_VIEW
+    return ReviewSample(item=item, position=position, record=record, views=views,
+                        annotated=annotated, candidates=tuple(record.candidates),
+                        model_box=record.box, has_truth=truth is not None,
+                        truth=truth.modal if truth is not None else None)
+
+
+def load_sample(reader: ShardReader, queue: Sequence[QueueItem], position: int) -> ReviewSample:
+    """The full row of queue entry ``position`` (reads one row group of the set)."""
+    item = queue[position]
+    row = reader.row(item.index)
+    if row["sample_id"] != item.sample_id:
+        raise ReviewError(f"{reader.directory} changed while reviewing (row {item.index})")
+    return sample_from_record(reader.model.model_validate(row), item, position)
+
+
+class SampleLoader:
+    """``load_sample`` with the last ``cache_groups`` row groups kept, so a queue that jumps
+    between row groups (lowest score first) re-reads none of them in a small set."""
+
+    def __init__(self, reader: ShardReader, queue: Sequence[QueueItem],
+                 cache_groups: int = 3) -> None:
+        self.reader, self.queue, self.cache_groups = reader, queue, max(1, cache_groups)
+        self._tables: OrderedDict[tuple[int, int], object] = OrderedDict()
+
+    def __call__(self, position: int) -> ReviewSample:
+        item = self.queue[position]
+        file_index, group, row = self.reader.locate(item.index)
+        key = (file_index, group)
+        table = self._tables.pop(key, None)
+        if table is None:
+            table = self.reader.read_row_group(file_index, group)
+        self._tables[key] = table
+        while len(self._tables) > self.cache_groups:
+            self._tables.popitem(last=False)
+        data = table.slice(row, 1).to_pylist()[0]
+        if data["sample_id"] != item.sample_id:
+            raise ReviewError(f"{self.reader.directory} changed while reviewing "
+                              f"(row {item.index})")
+        return sample_from_record(self.reader.model.model_validate(data), item, position)
+
+
+class Prefetcher:
+    """Loads one queue entry ahead in a thread, so the next sample is ready at the decision.
+
+    Every load runs in the one worker thread (a ``ShardReader`` is not shared across threads).
+    """
+
+    def __init__(self, load: Callable[[int], ReviewSample]) -> None:
+        self._load = load
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="review-prefetch")
+        self._pending: tuple[int, Future] | None = None
+
+    def prefetch(self, position: int | None) -> None:
+        if position is None or (self._pending and self._pending[0] == position):
+            return
+        self._pending = (position, self._pool.submit(self._load, position))
+
+    def get(self, position: int) -> ReviewSample:
+        if self._pending and self._pending[0] == position:
+            future = self._pending[1]
+            self._pending = None
+            return future.result()
+        return self._pool.submit(self._load, position).result()
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+
+def spot_check_count(queue: Sequence[QueueItem]) -> int:
+    return sum(1 for it in queue if it.spot_check)

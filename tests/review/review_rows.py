@@ -1,0 +1,81 @@
+"""Tiny annotated rows and shard sets for the review tests (synthetic rows, real JPEGs)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+from ovla_data.records import (
+    AnnotatedImage,
+    AnnotatedRobotStep,
+    Box,
+    Candidate,
+    Provenance,
+    SimTruth,
+)
+from ovla_data.shards import ShardWriter
+
+from factories import make_captured, make_robot_step
+
+TOP = Box(x1=16, y1=12, x2=48, y2=36)
+SECOND = Box(x1=4, y1=4, x2=20, y2=20)
+TRUTH = Box(x1=17, y1=12, x2=47, y2=37)
+
+
+def sim_truth(obj: str, modal: Box | None) -> SimTruth:
+    return SimTruth(object=obj, modal=modal, visibility=1.0 if modal else 0.0,
+                    intrinsics=[50.0, 50.0, 32.0, 24.0], world_from_camera=[0.0] * 16,
+                    world_from_object=[0.0] * 16)
+
+
+def make_row(i: int, *, status: str = "needs_review", score: float | None = 0.4,
+             obj: str = "apple", source: str = "phone", reasons: Sequence[str] = ("low_score",),
+             candidates: int = 2, truth: Box | None | str = "none") -> AnnotatedImage:
+    """An annotated 64x48 image: ``candidates`` boxes (TOP scored ``score``, then SECOND), the
+    top one chosen; ``truth`` a modal box, None (not visible) or "none" (no ground truth)."""
+    base = make_captured(i, obj=obj)
+    cands = [Candidate(box=TOP, score=score or 0.0, query=obj),
+             Candidate(box=SECOND, score=(score or 0.0) / 2, query=obj)][:candidates]
+    return AnnotatedImage(
+        **base.model_dump(exclude={"source"}),
+        source=source,
+        candidates=cands,
+        box=TOP if cands else None,
+        provenance=Provenance(source="model", detector="fixed", model_id="fixed-v1",
+                              prompt=obj, score=score) if cands else None,
+        status=status,
+        reasons=list(reasons) if status == "needs_review" else [],
+    ).model_copy(update={"truth": None if truth == "none" else sim_truth(obj, truth)})
+
+
+def make_robot_row(episode: int, frame: int, *, score: float = 0.3) -> AnnotatedRobotStep:
+    step = make_robot_step(episode, frame)
+    box = Box(x1=4, y1=4, x2=20, y2=16)
+    return AnnotatedRobotStep(
+        **step.model_dump(),
+        candidates=[Candidate(box=box, score=score, query="apple")],
+        box=box,
+        provenance=Provenance(source="model", detector="fixed", prompt="apple", score=score),
+        status="needs_review",
+        reasons=["low_score"],
+        box_origin="detected",
+        keyframe=True,
+    )
+
+
+def write_set(path: Path, rows: Sequence) -> Path:
+    with ShardWriter(path, type(rows[0]), command="test", row_group_rows=4) as writer:
+        writer.write_many(rows)
+    return path
+
+
+def standard_rows() -> list[AnnotatedImage]:
+    """Six rows: four to review (scores .4 .2 .3 and no detection), two auto-accepted."""
+    return [
+        make_row(0, score=0.4, truth=TRUTH),
+        make_row(1, score=0.2, obj="pear", source="sim", reasons=("ambiguous",), truth=None),
+        make_row(2, status="auto", score=0.9, truth=TOP),
+        make_row(3, score=0.3, truth=SECOND),
+        make_row(4, score=None, candidates=0, reasons=("no_detection",), truth=TRUTH),
+        make_row(5, status="auto", score=0.8, obj="pear", truth=TOP),
+    ]
