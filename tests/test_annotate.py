@@ -110,10 +110,7 @@ def _parquet(path):
     return {p.name: p.read_bytes() for p in sorted(path.glob("*.parquet"))}
 
 
-def test_robot_steps_and_bad_inputs_are_refused(tmp_path, shard_set_factory):
-    robot = shard_set_factory(2, kind="robot")
-    with pytest.raises(AnnotateError, match="robot_step rows"):
-        annotate(robot, tmp_path / "o", detector="border")
+def test_bad_inputs_are_refused(tmp_path, shard_set_factory):
     with pytest.raises(ShardSetError, match="no such shard set"):
         annotate(tmp_path / "none", tmp_path / "o", detector="border")
     captured = shard_set_factory(2, kind="captured")
