@@ -14,8 +14,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ovla_data.records import QuarantineEntry, Record
-from ovla_data.shards import MARKERS_DIR, ShardWriter, write_atomic
+from ovla_data.records import ParentRef, QuarantineEntry, Record
+from ovla_data.shards import MARKERS_DIR, ShardWriter, prepare_output, write_atomic, write_manifest
 
 
 @dataclass
@@ -93,3 +93,31 @@ def read_run_key(directory: Path) -> str | None:
 def write_run_key(directory: Path, key: str) -> None:
     (Path(directory) / MARKERS_DIR).mkdir(parents=True, exist_ok=True)
     write_atomic(Path(directory) / MARKERS_DIR / RUN_KEY, key)
+
+
+def begin_run(stage: Stage, directory: Path, *, resume: bool, overwrite: bool,
+              run_key: str | None, progress: Callable[[int], None] | None) -> list[int]:
+    """Prepare ``directory`` for a run (resuming an unfinished one of the same ``run_key``)
+    and return the indices of the tasks still to do; every engine starts here."""
+    resume = resume or (run_key is not None and read_run_key(directory) == run_key)
+    prepare_output(directory, overwrite=overwrite, resume=resume)
+    if not resume:
+        remove_task_markers(directory)
+    if run_key is not None:
+        write_run_key(directory, run_key)
+    todo = pending_tasks(directory, len(stage.tasks))
+    if progress is not None and len(todo) < len(stage.tasks):
+        progress(len(stage.tasks) - len(todo))
+    return todo
+
+
+def finish_run(stage: Stage, directory: Path, todo: Sequence[int], *,
+               parents: Sequence[ParentRef] = (), command: str | None = None,
+               info: dict[str, Any] | None = None,
+               quarantine: Sequence[QuarantineEntry] = ()) -> StageResult:
+    """Write the manifest from the tasks' completed files; every engine ends here."""
+    manifest = write_manifest(directory, stage.model, parents=parents, command=command,
+                              info=info, quarantine=quarantine)
+    remove_task_markers(directory)
+    return StageResult(rows=manifest.num_rows, tasks_run=len(todo),
+                       tasks_skipped=len(stage.tasks) - len(todo), quarantine=list(quarantine))

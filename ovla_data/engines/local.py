@@ -14,14 +14,11 @@ from typing import Any
 from ovla_data.engines.base import (
     Stage,
     StageResult,
-    pending_tasks,
-    read_run_key,
-    remove_task_markers,
+    begin_run,
+    finish_run,
     run_task,
-    write_run_key,
 )
 from ovla_data.records import ParentRef, QuarantineEntry
-from ovla_data.shards import prepare_output, write_manifest
 
 
 def default_workers() -> int:
@@ -99,16 +96,8 @@ def run_local(
     called with the number of tasks just finished (for a progress bar).
     """
     directory = Path(directory)
-    resume = resume or (run_key is not None and read_run_key(directory) == run_key)
-    prepare_output(directory, overwrite=overwrite, resume=resume)
-    if not resume:
-        remove_task_markers(directory)
-    if run_key is not None:
-        write_run_key(directory, run_key)
-    todo = pending_tasks(directory, len(stage.tasks))
-    skipped = len(stage.tasks) - len(todo)
-    if progress is not None and skipped:
-        progress(skipped)
+    todo = begin_run(stage, directory, resume=resume, overwrite=overwrite, run_key=run_key,
+                     progress=progress)
     workers = default_workers() if workers is None else max(1, workers)
     if workers == 1 or len(todo) <= 1:
         for index in todo:
@@ -124,8 +113,5 @@ def run_local(
                 future.result()
                 if progress is not None:
                     progress(1)
-    manifest = write_manifest(directory, stage.model, parents=parents, command=command,
-                              info=info, quarantine=quarantine)
-    remove_task_markers(directory)
-    return StageResult(rows=manifest.num_rows, tasks_run=len(todo), tasks_skipped=skipped,
-                       quarantine=list(quarantine))
+    return finish_run(stage, directory, todo, parents=parents, command=command, info=info,
+                      quarantine=quarantine)

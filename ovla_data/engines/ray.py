@@ -18,15 +18,12 @@ from typing import Any
 from ovla_data.engines.base import (
     Stage,
     StageResult,
-    pending_tasks,
-    read_run_key,
-    remove_task_markers,
+    begin_run,
+    finish_run,
     run_task,
-    write_run_key,
 )
 from ovla_data.errors import MissingDependencyError
 from ovla_data.records import ParentRef, QuarantineEntry
-from ovla_data.shards import prepare_output, write_manifest
 
 
 def _ray():
@@ -77,16 +74,8 @@ class RayEngine:
     ) -> StageResult:
         ray = _ray()
         directory = Path(directory).resolve()
-        resume = resume or (run_key is not None and read_run_key(directory) == run_key)
-        prepare_output(directory, overwrite=overwrite, resume=resume)
-        if not resume:
-            remove_task_markers(directory)
-        if run_key is not None:
-            write_run_key(directory, run_key)
-        todo = pending_tasks(directory, len(stage.tasks))
-        skipped = len(stage.tasks) - len(todo)
-        if progress is not None and skipped:
-            progress(skipped)
+        todo = begin_run(stage, directory, resume=resume, overwrite=overwrite,
+                         run_key=run_key, progress=progress)
         if todo:
             started_here = not ray.is_initialized()
             if started_here:
@@ -111,8 +100,5 @@ class RayEngine:
             finally:
                 if started_here:
                     ray.shutdown()
-        manifest = write_manifest(directory, stage.model, parents=parents, command=command,
-                                  info=info, quarantine=quarantine)
-        remove_task_markers(directory)
-        return StageResult(rows=manifest.num_rows, tasks_run=len(todo), tasks_skipped=skipped,
-                           quarantine=list(quarantine))
+        return finish_run(stage, directory, todo, parents=parents, command=command,
+                          info=info, quarantine=quarantine)
