@@ -9,7 +9,9 @@ from ovla_data.cli import (
     annotate_cmd,
     capture,
     eval_cmd,
+    export_cmd,
     inspect_cmd,
+    mix_cmd,
     review_cmd,
     templates_cmd,
     validate_cmd,
@@ -53,6 +55,8 @@ app.command("review")(review_cmd.review)
 app.add_typer(templates_cmd.app, name="templates")
 app.command("inspect")(inspect_cmd.inspect)
 app.command("validate")(validate_cmd.validate)
+app.command("mix")(mix_cmd.mix)
+app.command("export")(export_cmd.export)
 
 
 def main() -> None:

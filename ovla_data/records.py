@@ -376,6 +376,19 @@ SCHEMA_MODELS: dict[str, type[BaseModel]] = {
 """Every model whose JSON Schema lives in ``schemas/``."""
 
 
+LAZY_ROW_MODELS: dict[str, str] = {"MixedSample": "ovla_data.mix.sample"}
+"""Row models that live in a stage's package, by name -> the module that registers them; imported
+when a manifest names one (and for the JSON Schemas), so ``import ovla_data.records`` stays
+light."""
+
+
+def _import_lazy_row_models() -> None:
+    import importlib
+
+    for module in dict.fromkeys(LAZY_ROW_MODELS.values()):
+        importlib.import_module(module)
+
+
 def register_row_model(cls: type[Record], kind: ShardSetKind) -> type[Record]:
     """Add a row model (e.g. mixed samples) so manifests can name it."""
     ROW_MODELS[cls.__name__] = cls
@@ -386,6 +399,8 @@ def register_row_model(cls: type[Record], kind: ShardSetKind) -> type[Record]:
 
 def row_model(name: str) -> type[Record]:
     """The row model a manifest names; an unknown name is a ShardSetError."""
+    if name not in ROW_MODELS and name in LAZY_ROW_MODELS:
+        _import_lazy_row_models()
     try:
         return ROW_MODELS[name]
     except KeyError:
@@ -508,6 +523,7 @@ def schema_fingerprint(schema) -> str:
 
 def json_schemas() -> dict[str, dict]:
     """JSON Schema of every stored model, by file name (``<Model>.json``)."""
+    _import_lazy_row_models()
     return {f"{name}.json": model.model_json_schema() for name, model in SCHEMA_MODELS.items()}
 
 
@@ -541,7 +557,10 @@ def _main(argv: list[str]) -> int:
         parser.print_help()
         return 1
     directory = Path(args.write_schemas) if args.write_schemas else schemas_dir()
-    for path in write_schemas(directory):
+    # run as __main__, this file is not the module that lazily imported row models register in
+    from ovla_data import records
+
+    for path in records.write_schemas(directory):
         sys.stdout.write(f"wrote {path}\n")
     return 0
 
