@@ -30,6 +30,7 @@ import os
 import re
 import sys
 import time
+from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -144,17 +145,18 @@ def parse_command(line: str) -> Command | None:
     return Command(action, text=text)
 
 
-class Decider:
+class Decider(ABC):
     """Where decisions come from. ``next_command`` returns None at the end of the input."""
 
     interactive = False
     where = "input"
 
+    @abstractmethod
     def next_command(self, sample: ReviewSample) -> Command | None:
-        raise NotImplementedError
+        """The next decision for ``sample``, or None when the input has ended."""
 
-    def close(self) -> None:
-        pass
+    def close(self) -> None:  # noqa: B027 - most deciders hold nothing to release
+        """Release the input (idempotent)."""
 
 
 class LineDecider(Decider):
