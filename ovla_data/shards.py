@@ -64,6 +64,21 @@ def _fsync(path: Path) -> None:
         os.close(fd)
 
 
+def fsync_dir(directory: Path) -> None:
+    """Make a rename or a new file in ``directory`` durable (best effort: some file systems
+    cannot fsync a directory)."""
+    try:
+        fd = os.open(directory, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
 def write_atomic(path: Path, data: str | bytes) -> None:
     """Write a file under a temporary name, fsync it, then rename it into place."""
     tmp = path.with_name(f".{path.name}.tmp")

@@ -15,7 +15,6 @@ apply wrote is replaced without ``overwrite``; anything else needs it.
 
 from __future__ import annotations
 
-import os
 import shutil
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -30,6 +29,7 @@ from ovla_data.shards import (
     ShardReader,
     ShardWriter,
     check_output,
+    fsync_dir,
     read_manifest,
     sha256_file,
 )
@@ -118,19 +118,6 @@ def check_reviewed_output(annotated: str | Path, out: str | Path, *,
     check_output(out, overwrite=overwrite)
 
 
-def _fsync_dir(directory: Path) -> None:
-    try:
-        fd = os.open(directory, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
 def apply_decisions(annotated: str | Path, log: str | Path | Mapping[str, ReviewDecision],
                     out: str | Path, *, keep_rejected: bool = False, overwrite: bool = False,
                     command: str | None = None) -> ApplySummary:
@@ -183,7 +170,7 @@ def apply_decisions(annotated: str | Path, log: str | Path | Mapping[str, Review
     if out.exists():
         out.rename(old)
     tmp.rename(out)
-    _fsync_dir(out.parent)
+    fsync_dir(out.parent)
     if old.exists():
         shutil.rmtree(old)
     return summary

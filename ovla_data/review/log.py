@@ -23,7 +23,7 @@ from pydantic import ValidationError
 
 from ovla_data.records import Box, ReviewDecision
 from ovla_data.review.errors import CorrectionsLogError
-from ovla_data.shards import utc_now
+from ovla_data.shards import fsync_dir, utc_now
 
 LOG_SUFFIX = ".corrections.jsonl"
 
@@ -109,19 +109,6 @@ def final_decisions(path: str | Path) -> dict[str, ReviewDecision]:
     return resolve(read_decisions(path)).final
 
 
-def _fsync_dir(directory: Path) -> None:
-    try:
-        fd = os.open(directory, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
 class CorrectionsLog:
     """An open corrections log: replays what is there, then appends one fsynced line a decision.
 
@@ -156,7 +143,7 @@ class CorrectionsLog:
             self._file.close()
             raise
         if created:
-            _fsync_dir(self.path.parent)
+            fsync_dir(self.path.parent)
         self._state = resolve(self.decisions)
 
     def _lock(self) -> None:

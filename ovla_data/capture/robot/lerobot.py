@@ -10,17 +10,17 @@ form is accepted when choosing cameras.
 v3.0
     Tasks in ``meta/tasks.parquet`` (the task text is the pandas index, stored as a ``task`` or
     ``__index_level_0__`` column, or a plain ``task`` column; ``task_index`` is a column).
-    Episodes in ``meta/episodes/chunk-XXX/file-XXX.parquet``: ``data/chunk_index``,
+    Episodes in ``meta/episodes/chunk-NNN/file-NNN.parquet``: ``data/chunk_index``,
     ``data/file_index`` locate the episode's rows in a multi-episode data file, and
     ``videos/<key>/chunk_index``, ``file_index``, ``from_timestamp`` its frames in a
     multi-episode mp4: a row's frame is at ``from_timestamp + timestamp`` in that file.
 v2.1
     Tasks in ``meta/tasks.jsonl``, episodes in ``meta/episodes.jsonl``, one data file
-    (``data/chunk-XXX/episode_XXXXXX.parquet``) and one mp4 per camera per episode; a row's
+    (``data/chunk-NNN/episode_NNNNNN.parquet``) and one mp4 per camera per episode; a row's
     frame is at its ``timestamp``.
 
 Other versions are refused (``UnsupportedDatasetError``) with the conversion to use. Episode
-ids are ``episode_XXXXXX``; an object map may also use the bare episode index.
+ids are ``episode_NNNNNN``; an object map may also use the bare episode index.
 """
 
 from __future__ import annotations
