@@ -35,6 +35,10 @@ def annotate(
     camera: str | None = typer.Option(None, "--camera",
                                       help="Robot steps: the camera to box the target in "
                                            "(default: the set's annotated camera)."),
+    check_camera: str | None = typer.Option(
+        None, "--check-camera",
+        help="Robot steps: also detect keyframes in this camera and send the episode to "
+             "review where the two views disagree."),
     keyframes: str = typer.Option("every:10", "--keyframes",
                                   help="Robot steps: detect on every:K steps or the first only "
                                        "(plus the last, and bisected where the box jumps)."),
@@ -88,7 +92,8 @@ def annotate(
     with progress_bar("annotating", tasks) as advance:
         summary = run_annotate(
             captures, out, detector=detector, model=model, options=extra, exemplars=exemplars,
-            threshold=threshold, camera=camera, keyframes=keyframes,
+            threshold=threshold, camera=camera, check_camera=check_camera,
+            keyframes=keyframes,
             interpolate=propagate == "interpolate",
             top_k=top_k, auto_accept=auto_accept, batch_size=batch_size, cache_dir=cache_dir,
             use_cache=not no_cache, workers=workers, overwrite=overwrite, progress=advance,

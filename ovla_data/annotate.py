@@ -324,6 +324,7 @@ def annotate(
     batch_size: int = 8,
     rows_per_task: int = ROWS_PER_TASK,
     camera: str | None = None,
+    check_camera: str | None = None,
     keyframes: str = "every:10",
     interpolate: bool = True,
     cache_dir: str | Path | None = None,
@@ -338,7 +339,9 @@ def annotate(
 
     Image captures give AnnotatedImage rows; robot steps give AnnotatedRobotStep rows, boxed in
     ``camera`` (default: the set's annotated camera) on ``keyframes`` (``every:K`` or
-    ``first``) and propagated between them (see ``ovla_data.annotate_robot``).
+    ``first``) and propagated between them (see ``ovla_data.annotate_robot``); with
+    ``check_camera``, each keyframe is also detected in that camera and flagged
+    ``camera_disagreement`` when the two views disagree (``ovla_data.cross_view``).
 
     Rerunning the same command after a crash finishes only the unfinished tasks (runs of at
     least ``rows_per_task`` rows) and gives the same output as an uninterrupted run.
@@ -365,24 +368,29 @@ def annotate(
     source = str(Path(captures).resolve())
     info = {"detector": name, "detector_options": {k: str(v) for k, v in opts.items()},
             "threshold": threshold, "top_k": top_k, "rules": asdict(rules)}
+    if check_camera is not None and reader.kind != "robot_step":
+        raise AnnotateError("--check-camera applies to robot steps; "
+                            f"{captures} holds image captures")
     if reader.kind == "robot_step":
         from ovla_data.annotate_robot import KeyframePolicy, RobotAnnotateStage, episode_tasks
 
         policy = KeyframePolicy.parse(keyframes)
         camera = camera or reader.manifest.info.get("annotated_camera")
         stage_fn: Any = RobotAnnotateStage(source, spec, camera, policy, rules, top_k,
-                                           threshold, interpolate, cache)
+                                           threshold, interpolate, cache, check_camera)
         stage = Stage(episode_tasks(reader), stage_fn, AnnotatedRobotStep)
         info.update({key: reader.manifest.info[key] for key in ("cameras", "fps", "task")
                      if key in reader.manifest.info})
-        info.update({"annotated_camera": camera, "keyframes": keyframes,
+        info.update({"annotated_camera": camera, "check_camera": check_camera,
+                     "keyframes": keyframes,
                      "propagation": "interpolate" if interpolate else "carry"})
     else:
         stage_fn = AnnotateStage(source, spec, rules, top_k, threshold, batch_size, cache)
         stage = Stage(group_tasks(reader, rows_per_task), stage_fn, AnnotatedImage)
     run_key = hashlib.sha256(json.dumps(
         [reader.manifest_sha256(), spec.name, spec.options, asdict(rules), top_k, threshold,
-         camera, keyframes, interpolate], sort_keys=True, default=str).encode()).hexdigest()
+         camera, check_camera, keyframes, interpolate], sort_keys=True,
+        default=str).encode()).hexdigest()
     result = run_stage(stage, out, engine=engine, workers=workers,
                        overwrite=overwrite, run_key=run_key,
                        parents=[reader.as_parent()], command=command, info=info,

@@ -112,6 +112,19 @@ def propagate(steps: int, keyframes: dict[int, np.ndarray | None], *,
     return out
 
 
+def _confident(result: KeyframeResult) -> np.ndarray | None:
+    """The keyframe's box unless it is missing or scored low."""
+    return result.box if result.box is not None and "low_score" not in result.reasons else None
+
+
+def _calibration(step: RobotStep, camera: str):
+    """The camera's calibration at this step, from sim rows' truth; None for real data."""
+    from ovla_data.cross_view import Calibration
+
+    truth = step.truth[step.cameras.index(camera)] if step.truth else None
+    return Calibration.from_lists(truth.intrinsics, truth.world_from_camera) if truth else None
+
+
 @dataclass(frozen=True)
 class EpisodeTask:
     """One episode: its id and the global row indices of its steps, in frame order."""
@@ -145,6 +158,7 @@ class RobotAnnotateStage:
     threshold: float = 0.1
     interpolate: bool = True
     cache_dir: str | None = None
+    check_camera: str | None = None
 
     def __call__(self, task: EpisodeTask) -> Iterator[AnnotatedRobotStep]:
         reader = _worker_reader(self.input_dir)
@@ -163,6 +177,8 @@ class RobotAnnotateStage:
                 yield self._unannotated(step, camera, ["unparsed_instruction"])
             return
         results = self._keyframes(steps, camera, target, detector, cache)
+        if self.check_camera is not None:
+            self._cross_check(steps, camera, target, results, detector, cache)
         boxes = propagate(len(steps), {t: r.box for t, r in results.items()},
                           interpolate=self.interpolate)
         reasons = sorted({reason for r in results.values() for reason in r.reasons
@@ -182,7 +198,8 @@ class RobotAnnotateStage:
             return hit
         truth = step.truth[index] if step.truth else None
         request = DetectionRequest(decode_rgb(image), (target,),
-                                   {"sample_id": step.sample_id, "truth": truth})
+                                   {"sample_id": step.sample_id, "truth": truth,
+                                    "camera": camera})
         (found,) = detector.detect([request]) or [None]
         if found is None:
             raise DetectorError(f"{detector.name} returned no answer for {step.sample_id}")
@@ -234,6 +251,28 @@ class RobotAnnotateStage:
                     run((a + b) // 2)
                     changed = True
         return results
+
+    def _cross_check(self, steps: Sequence[RobotStep], camera: str, target: str,
+                     results: dict[int, KeyframeResult], detector: Detector,
+                     cache: DetectionCache | None) -> None:
+        """Flag keyframes whose box disagrees with the check camera's view of the same step."""
+        from ovla_data.cross_view import views_disagree
+
+        other = self.check_camera
+        if other not in steps[0].cameras or other == camera:
+            raise AnnotateError(f"--check-camera {other!r} must be another of this episode's "
+                                f"cameras {steps[0].cameras} (annotated: {camera!r})")
+        for t, result in results.items():
+            step = steps[t]
+            check = self._decide(step, other, self._detect(step, other, target, detector, cache))
+            mine, theirs = _confident(result), _confident(check)
+            presence = (mine is not None and check.box is None) or (
+                theirs is not None and result.box is None)
+            geometry = mine is not None and theirs is not None and views_disagree(
+                mine, theirs, _calibration(step, camera), _calibration(step, other))
+            if presence or geometry:
+                result.reasons = sorted({*result.reasons, "camera_disagreement"})
+                result.status = "needs_review"
 
     def _jumps(self, results: dict[int, KeyframeResult]) -> set[str]:
         frames = sorted(results)

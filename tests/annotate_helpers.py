@@ -41,3 +41,29 @@ class CountingDetector(Detector):
 def calls(log: str | Path) -> list[str]:
     path = Path(log)
     return path.read_text().split() if path.exists() else []
+
+
+class ShiftedCameraDetector(Detector):
+    """Sim ground truth, with the boxes of camera ``camera`` moved down by ``shift`` box
+    heights (a detector that boxes the wrong thing in one view)."""
+
+    name = "shifted-camera"
+    model_id = "shifted-camera-v1"
+
+    def __init__(self, *, camera: str = "left", shift: float = 2.0, **_):
+        self.camera, self.shift = camera, shift
+        self.inner = SimTruthDetector()
+
+    def settings(self):
+        return {"camera": self.camera, "shift": self.shift}
+
+    def detect(self, requests):
+        out = []
+        for request, found in zip(requests, self.inner.detect(requests), strict=True):
+            if request.meta.get("camera") == self.camera and len(found):
+                xyxy = found.xyxy.copy()
+                xyxy[:, [1, 3]] += self.shift * (xyxy[:, 3] - xyxy[:, 1])[:, None]
+                found = Detections(xyxy, found.scores, found.query_ids).clipped(
+                    request.width, request.height)
+            out.append(found)
+        return out

@@ -60,3 +60,21 @@ def test_eval_without_truth_is_an_error(shard_set_factory):
     result = invoke("eval", str(shard_set_factory(2, kind="annotated")))
     assert result.exit_code == 2
     assert "no rows with ground truth" in result.output
+
+
+def test_check_camera_option(captures, tmp_path):
+    from ovla_data.capture.sim.episodes import capture_sim_episodes
+    from ovla_data.shards import ShardReader
+
+    episodes = tmp_path / "episodes"
+    capture_sim_episodes(episodes, load_rig(), episodes=1, steps=4, seed=1, size=(96, 72),
+                         workers=1)
+    result = invoke("annotate", str(episodes), "--out", str(tmp_path / "cli"), "--detector",
+                    "sim-gt", "--check-camera", "wrist", "--no-cache", "--workers", "1")
+    assert result.exit_code == 0, result.output
+    assert ShardReader(tmp_path / "cli").manifest.info["check_camera"] == "wrist"
+    result = invoke("annotate", str(captures), "--out", str(tmp_path / "bad"), "--detector",
+                    "border", "--check-camera", "left", "--no-cache")
+    assert result.exit_code == 2
+    assert "--check-camera applies to robot steps" in result.output
+    assert not (tmp_path / "bad").exists()
