@@ -87,18 +87,27 @@ def _truth_boxes(truth: str | Path | None) -> dict[str, dict | None] | None:
 
 
 def evaluate(annotated: str | Path, *, truth: str | Path | None = None) -> EvalReport:
-    """Score an annotated image shard set against sim ground truth or a reviewed shard set."""
+    """Score an annotated image or robot shard set against sim ground truth (robot steps: the
+    annotated camera's truth; the source is the dataset) or a reviewed shard set."""
     reader = ShardReader(annotated)
     if "candidates" not in reader.schema.names:
         raise EvalError(f"{annotated} is not annotated (run ovla-data annotate first)")
     reviewed = _truth_boxes(truth)
-    columns = ["sample_id", "object", "source", "box", "status", "truth"]
+    robot = reader.kind == "robot_step"
+    columns = ["sample_id", "object", "box", "status", "truth"] + (
+        ["dataset", "cameras", "annotated_camera"] if robot else ["source"])
     ious, flagged = [], []
     by_object: dict[str, list[float]] = defaultdict(list)
     by_source: dict[str, list[float]] = defaultdict(list)
     rows = 0
     for row in reader.iter_rows(columns=columns):
         rows += 1
+        if robot:
+            row["source"] = row["dataset"]
+            camera = row["annotated_camera"]
+            truths = row["truth"] or []
+            row["truth"] = (truths[row["cameras"].index(camera)]
+                            if truths and camera in row["cameras"] else None)
         if reviewed is not None:
             if row["sample_id"] not in reviewed:
                 continue

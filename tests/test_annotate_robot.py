@@ -155,3 +155,26 @@ def test_cli_on_robot_steps(episodes, tmp_path):
     bad = invoke("annotate", str(episodes), "--out", str(tmp_path / "b"), "--keyframes",
                  "sometimes")
     assert bad.exit_code == 2 and "--keyframes" in bad.output
+
+
+def test_eval_scores_robot_steps_on_the_annotated_camera(episodes, tmp_path):
+    from ovla_data.eval import evaluate
+
+    out = tmp_path / "annotated"
+    annotate(episodes, out, detector="sim-gt", keyframes="every:3", use_cache=False, workers=1)
+    report = evaluate(out)
+    assert report.evaluated == report.rows == 16
+    assert report.recall_50 == 1.0
+    assert list(report.per_source) == [ShardReader(episodes).row(0)["dataset"]]
+    left = tmp_path / "left"
+    annotate(episodes, left, detector="fixed", model=_fixed_everywhere(tmp_path, episodes),
+             camera="left", use_cache=False, workers=1)
+    assert evaluate(left).recall_50 == 0.0
+
+
+def _fixed_everywhere(tmp_path, episodes):
+    path = tmp_path / "far.json"
+    path.write_text(json.dumps({
+        r["sample_id"]: [{"box": [0, 0, 3, 3], "score": 0.9, "query": r["object"]}]
+        for r in ShardReader(episodes).iter_rows(columns=["sample_id", "object"])}))
+    return str(path)
