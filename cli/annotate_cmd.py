@@ -16,12 +16,13 @@ def annotate(
     out: Path = typer.Option(..., "--out", "-o", help="The annotated shard set to write."),
     detector: str = typer.Option("auto", "--detector", "-d",
                                  help="auto, border, transformers, dinox, exemplar, sim-gt, "
-                                      "fixed (auto: dinox with DDS_CLOUDAPI_TOKEN, else a "
-                                      "local --model, else exemplar with --exemplars, else "
+                                      "fixed (auto: dinox with DDS_CLOUDAPI_TOKEN, else "
+                                      "exemplar with --exemplars, else a local --model, else "
                                       "border)."),
     model: str | None = typer.Option(None, "--model", "-m",
-                                     help="Local model directory or hub id (transformers), or "
-                                          "the JSON file of the fixed detector."),
+                                     help="Local model directory or hub id (transformers; "
+                                          "exemplar: an OWLv2/OWL-ViT for image-guided "
+                                          "matching), or the JSON file of the fixed detector."),
     exemplars: Path | None = typer.Option(None, "--exemplars",
                                           help="A reviewed shard set whose accepted boxes the "
                                                "exemplar detector matches (auto picks it)."),

@@ -287,16 +287,16 @@ class AnnotateStage:
 
 
 def choose_detector(name: str, model: str | None, exemplars: str | Path | None = None) -> str:
-    """Resolve ``auto``: dinox with a token, a local transformers model, exemplar matching when
-    reviewed crops are given, else border."""
+    """Resolve ``auto``: dinox with a token; exemplar matching when reviewed crops are given
+    (OWL image-guided with a local ``model``); a local transformers model; else border."""
     if name != "auto":
         return name
     if os.environ.get("DDS_CLOUDAPI_TOKEN"):
         return "dinox"
-    if model and Path(model).is_dir():
-        return "transformers"
     if exemplars is not None:
         return "exemplar"
+    if model and Path(model).is_dir():
+        return "transformers"
     return "border"
 
 
@@ -359,7 +359,7 @@ def annotate(
         opts.setdefault("model", model)
     if exemplars is not None:
         opts.setdefault("exemplars", str(Path(exemplars).resolve()))
-    if name in ("transformers", "dinox"):
+    if name in ("transformers", "dinox") or (name == "exemplar" and model):
         opts.setdefault("threshold", threshold)
     spec = DetectorSpec(name, opts)
     _worker_detector(spec)  # fail fast on a bad model, token or option; reused in-process

@@ -165,6 +165,7 @@ def test_auto_detector_choice(monkeypatch, tmp_path):
     assert choose_detector("auto", None) == "border"
     assert choose_detector("auto", str(tmp_path)) == "transformers"
     assert choose_detector("auto", None, tmp_path) == "exemplar"
+    assert choose_detector("auto", str(tmp_path), tmp_path) == "exemplar"
     monkeypatch.setenv("DDS_CLOUDAPI_TOKEN", "t")
     assert choose_detector("auto", None) == "dinox"
     assert choose_detector("border", None) == "border"
