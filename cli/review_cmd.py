@@ -145,6 +145,10 @@ def _report_apply(summary) -> None:
     typer.echo(f"wrote {summary.rows_out} rows to {summary.out}: decided {summary.decided} "
                f"({statuses}); {summary.excluded} rejected left out; "
                f"{summary.needs_review} still need review")
+    if summary.propagated:
+        redone = ", ".join(f"{k} {v}" for k, v in sorted(summary.propagated.items()))
+        typer.echo(f"re-propagated {sum(summary.propagated.values())} robot steps from the "
+                   f"reviewed keyframes ({redone})")
     if summary.unmatched:
         typer.echo(f"note: {summary.unmatched} logged decisions are for samples not in this set",
                    err=True)

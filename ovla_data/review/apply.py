@@ -8,6 +8,20 @@ decided box is the model's, ``corrected`` when it moved, ``not_visible`` (no box
 keep their annotate status and model provenance. The log is matched by ``sample_id``, so it
 applies onto a re-annotated set just the same: re-annotating never overwrites a decision.
 
+Robot episodes are re-propagated from the reviewed keyframes (``repropagate``): in an episode
+with a decision, every step with a decision (but a reject) is a fixed keyframe with the decided
+box (None for "not visible"), and so is every undecided detector keyframe, with the model's
+box. The steps in between are redone with ``annotate_robot.propagate`` (interpolated, or
+carried when annotate carried: the manifest's ``propagation``) where a person decided one of
+the two fixed keyframes beside them; steps between two model keyframes are left as annotate
+wrote them. A redone step keeps ``box_origin`` ``propagated`` (``none`` without a box), gets
+``human`` provenance from the latest decision beside it (``replaced``: its old box) and a reason
+``propagated from reviewed keyframes A, B`` (frame indices), and a status: ``accepted`` when its
+box did not move, ``corrected`` when it did, ``not_visible`` between two keyframes without a
+box; ``needs_review`` while a keyframe beside it is undecided, or when one side is visible and
+the other not (where the object appears is not known; the box is then None, reason
+``visibility_change``, and review shows that step).
+
 REVIEWED is written under a temporary name beside it and swapped in by rename, so it is always
 either the previous complete set or the new one, never half written. A set that an earlier
 apply wrote is replaced without ``overwrite``; anything else needs it.
@@ -20,7 +34,9 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ovla_data.records import AnnotatedRobotStep, Provenance, ReviewDecision
+import numpy as np
+
+from ovla_data.records import AnnotatedRobotStep, Box, Provenance, ReviewDecision
 from ovla_data.review.errors import ReviewError
 from ovla_data.review.log import read_decisions, resolve, same_box, summarize
 from ovla_data.review.queue import check_reviewable
@@ -41,7 +57,8 @@ REVIEW_INFO_KEY = "review"
 @dataclass
 class ApplySummary:
     """What apply wrote: rows in and out, final statuses of the decided rows, how many rejected
-    rows were left out, log decisions whose sample is not in the set, rows still to review."""
+    rows were left out, log decisions whose sample is not in the set, rows still to review,
+    and the statuses of robot steps re-propagated from reviewed keyframes."""
 
     out: Path
     rows_in: int = 0
@@ -51,6 +68,7 @@ class ApplySummary:
     excluded: int = 0
     unmatched: int = 0
     needs_review: int = 0
+    propagated: dict[str, int] = field(default_factory=dict)
 
 
 def human_provenance(record, decision: ReviewDecision) -> Provenance:
@@ -84,6 +102,8 @@ def decided_row(record, decision: ReviewDecision):
                               "box: fix that log line")
         update["box"] = decision.box
         update["status"] = "accepted" if same_box(decision.box, record.box) else "corrected"
+        if isinstance(record, AnnotatedRobotStep) and record.box_origin == "none":
+            update["box_origin"] = "detected"  # a person boxed it: no longer "not visible"
     elif decision.action == "not_visible":
         update["box"] = None
         update["status"] = "not_visible"
@@ -97,6 +117,115 @@ def decided_row(record, decision: ReviewDecision):
     else:
         raise ReviewError(f"cannot apply a {decision.action} decision")
     return record.model_copy(update=update)
+
+
+@dataclass(frozen=True)
+class Redone:
+    """A robot step re-propagated from reviewed keyframes: its new box, origin, status, the
+    decision its provenance names and the fixed frames it lies between."""
+
+    box: Box | None
+    origin: str
+    status: str
+    decision: ReviewDecision
+    frames: tuple[int, ...]
+    reason: str | None = None
+
+
+def _fixed_box(decision: ReviewDecision) -> Box | None:
+    return decision.box if decision.action in ("accept", "choose", "edit") else None
+
+
+def repropagate(steps: list[dict], final: Mapping[str, ReviewDecision], *,
+                interpolate: bool = True) -> dict[str, Redone]:
+    """The steps of one episode to redo from its reviewed keyframes, by ``sample_id``.
+
+    ``steps`` are the episode's rows (``sample_id``, ``frame_index``, ``keyframe``, ``box``
+    as a dict or None, ``status``) in any order; the rule is the module's.
+    """
+    from ovla_data.annotate_robot import propagate
+
+    steps = sorted(steps, key=lambda r: r["frame_index"])
+    if not any(r["sample_id"] in final for r in steps):
+        return {}
+    fixed: dict[int, np.ndarray | None] = {}
+    human: dict[int, ReviewDecision] = {}
+    settled: dict[int, bool] = {}
+    for t, row in enumerate(steps):
+        decision = final.get(row["sample_id"])
+        if decision is not None and decision.action == "reject":
+            continue
+        if decision is not None:
+            box = _fixed_box(decision)
+            human[t] = decision
+            settled[t] = True
+        elif row["keyframe"]:
+            box = Box.model_validate(row["box"]) if row["box"] is not None else None
+            settled[t] = row["status"] != "needs_review"
+        else:
+            continue
+        fixed[t] = np.asarray(box.xyxy(), dtype=np.float64) if box is not None else None
+    if not human:
+        return {}
+    boxes = propagate(len(steps), fixed, interpolate=interpolate)
+    frames = sorted(fixed)
+    out: dict[str, Redone] = {}
+    for t, row in enumerate(steps):
+        if t in fixed or row["sample_id"] in final:
+            continue
+        before = [f for f in frames if f < t][-1:]
+        after = [f for f in frames if f > t][:1]
+        beside = before + after
+        decided = [human[f] for f in beside if f in human]
+        if not decided:
+            continue
+        xyxy, origin = boxes[t]
+        box = Box.from_xyxy(xyxy) if xyxy is not None else None
+        old = Box.model_validate(row["box"]) if row["box"] is not None else None
+        change = len({fixed[f] is not None for f in beside}) > 1
+        reason = "visibility_change" if change else None
+        if change:
+            box, origin = None, "none"
+        if change or not all(settled[f] for f in beside):
+            status = "needs_review"
+        elif box is None:
+            status = "not_visible"
+        else:
+            status = "accepted" if same_box(box, old) else "corrected"
+        latest = max(decided, key=lambda d: d.decided_at)
+        out[row["sample_id"]] = Redone(box, origin, status, latest, tuple(
+            steps[f]["frame_index"] for f in beside), reason)
+    return out
+
+
+def redone_row(record: AnnotatedRobotStep, redone: Redone) -> AnnotatedRobotStep:
+    """``record`` re-propagated: the new box, origin and status, human provenance from the
+    decision beside it (replacing the step's old box) and a reason naming the keyframes."""
+    provenance = human_provenance(record, redone.decision).model_copy(
+        update={"replaced": record.box, "score": None})
+    reasons = [r for r in record.reasons if not r.startswith("propagated from reviewed")]
+    reasons.append("propagated from reviewed keyframes "
+                   + ", ".join(str(f) for f in redone.frames))
+    if redone.reason and redone.reason not in reasons:
+        reasons.append(redone.reason)
+    return record.model_copy(update={"box": redone.box, "box_origin": redone.origin,
+                                     "status": redone.status, "provenance": provenance,
+                                     "reasons": reasons})
+
+
+def _redone(reader: ShardReader, final: Mapping[str, ReviewDecision]) -> dict[str, Redone]:
+    """Every robot step of ``reader`` to re-propagate (read from a column projection)."""
+    if reader.model is not AnnotatedRobotStep or not final:
+        return {}
+    episodes: dict[str, list[dict]] = {}
+    columns = ["sample_id", "episode_id", "frame_index", "keyframe", "box", "status"]
+    for row in reader.iter_rows(columns=columns):
+        episodes.setdefault(row["episode_id"], []).append(row)
+    interpolate = reader.manifest.info.get("propagation", "interpolate") != "carry"
+    out: dict[str, Redone] = {}
+    for steps in episodes.values():
+        out.update(repropagate(steps, final, interpolate=interpolate))
+    return out
 
 
 def _is_review_output(out: Path) -> bool:
@@ -145,11 +274,17 @@ def apply_decisions(annotated: str | Path, log: str | Path | Mapping[str, Review
         if leftover.exists():
             shutil.rmtree(leftover)
     seen: set[str] = set()
+    redo = _redone(reader, final)
     with ShardWriter(tmp, reader.model, parents=[reader.as_parent()], command=command,
                      info={}) as writer:
         for record in reader.iter_records():
             summary.rows_in += 1
             decision = final.get(record.sample_id)
+            redone = redo.get(record.sample_id)
+            if redone is not None:
+                record = redone_row(record, redone)
+                summary.propagated[record.status] = summary.propagated.get(record.status,
+                                                                           0) + 1
             if decision is not None:
                 seen.add(record.sample_id)
                 record = decided_row(record, decision)
@@ -166,6 +301,8 @@ def apply_decisions(annotated: str | Path, log: str | Path | Mapping[str, Review
         info.update(statuses=dict(sorted(summary.statuses.items())),
                     excluded=summary.excluded, unmatched=summary.unmatched,
                     needs_review=summary.needs_review)
+        if summary.propagated:
+            info["propagated"] = dict(sorted(summary.propagated.items()))
         writer.info = {REVIEW_INFO_KEY: info}
     if out.exists():
         out.rename(old)

@@ -7,23 +7,39 @@ source and reason filters narrow any of them. ``sample_accepted`` adds that shar
 auto-accepted rows, drawn with ``seed`` and mixed in at drawn places, so the reviewer cannot
 tell them apart: the guard against agreeing with the model by habit.
 
+Robot steps come by episode: episodes in the order of their lowest-scoring queued keyframe, and
+in an episode its keyframes first (lowest score first), then its other steps in frame order. The
+detector only ran on keyframes; the steps between were propagated from them, and apply redoes
+them from the keyframes a person fixed (``apply``), so a propagated step is passed over
+(``covered``) once the keyframes on both sides of it are decided and agree on visibility (both
+boxed or both not visible). It still comes up when a neighbouring keyframe is undecided or was
+rejected, or when one neighbour is visible and the other not (where the object appears or
+disappears is not known: a person places that step). An episode without keyframes (nothing
+annotated) is reviewed step by step. ``--queue all`` orders robot steps the same way.
+
 The queue is built from a column projection (no image bytes); a sample's images are read when
 it is shown (``load_sample``), one row group at a time, and ``Prefetcher`` reads the next one
 while the person decides. Robot steps are reviewed in their annotated camera; the other cameras
-come along as extra views (the episode's keyframes are another issue's: ``QueueItem`` carries
-the episode and frame so a keyframe view can be added without changing the queue).
+come along as extra views, and ``SampleLoader`` adds the episode's keyframes (the annotated
+camera's image and model box at each, read once per episode) for the viewer's keyframe strip.
 """
 
 from __future__ import annotations
 
 from collections import OrderedDict
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from ovla_data.records import AnnotatedImage, AnnotatedRobotStep, Box, Candidate
+from ovla_data.records import (
+    AnnotatedImage,
+    AnnotatedRobotStep,
+    Box,
+    Candidate,
+    ReviewDecision,
+)
 from ovla_data.review.errors import ReviewError
 from ovla_data.shards import ShardReader
 
@@ -56,8 +72,34 @@ class QueueSpec:
 
 
 @dataclass(frozen=True)
+class EpisodeKeyframes:
+    """The keyframes of one robot episode, in frame order (one object shared by its steps):
+    frame, global row, ``sample_id``, whether the model boxed the target there, and whether
+    the keyframe is settled without a person (its status is not ``needs_review``)."""
+
+    episode_id: str
+    frames: tuple[int, ...] = ()
+    rows: tuple[int, ...] = ()
+    sample_ids: tuple[str, ...] = ()
+    visible: tuple[bool, ...] = ()
+    settled: tuple[bool, ...] = ()
+
+    def around(self, frame: int) -> tuple[int, ...]:
+        """Positions (into ``frames``) of the nearest keyframe before and after ``frame``
+        (one when ``frame`` is outside them; none when it is a keyframe itself)."""
+        if frame in self.frames:
+            return ()
+        before = [k for k, f in enumerate(self.frames) if f < frame]
+        after = [k for k, f in enumerate(self.frames) if f > frame]
+        return tuple(([before[-1]] if before else []) + ([after[0]] if after else []))
+
+
+@dataclass(frozen=True)
 class QueueItem:
-    """One row to review: where it is (global row index) and what ranks and filters it."""
+    """One row to review: where it is (global row index) and what ranks and filters it.
+
+    Robot steps carry their episode, frame, whether the detector ran there (``keyframe``) and
+    the episode's keyframes."""
 
     index: int
     sample_id: str
@@ -70,6 +112,36 @@ class QueueItem:
     spot_check: bool = False
     episode_id: str | None = None
     frame_index: int | None = None
+    keyframe: bool = False
+    keyframes: EpisodeKeyframes | None = field(default=None, repr=False)
+
+    @property
+    def propagated(self) -> bool:
+        """A robot step whose box was propagated from the episode's keyframes."""
+        return (not self.keyframe and self.keyframes is not None
+                and bool(self.keyframes.frames))
+
+
+def covered(item: QueueItem, final: Mapping[str, ReviewDecision]) -> bool:
+    """Whether a propagated step needs no look of its own: a person decided a keyframe beside
+    it, every keyframe beside it is decided (or settled without review, then with the model's
+    box), none of them was rejected, and they agree on visibility."""
+    if not item.propagated or item.frame_index is None:
+        return False
+    episode = item.keyframes
+    visible, decided = set(), False
+    for k in episode.around(item.frame_index):
+        decision = final.get(episode.sample_ids[k])
+        if decision is None:
+            if not episode.settled[k]:
+                return False
+            visible.add(episode.visible[k])
+        elif decision.action == "reject":
+            return False
+        else:
+            decided = True
+            visible.add(decision.box is not None)
+    return decided and len(visible) == 1
 
 
 def _score(row: dict) -> float | None:
@@ -96,9 +168,10 @@ def read_items(reader: ShardReader) -> list[QueueItem]:
     """Every row of an annotated set as a queue item (no image bytes are read)."""
     check_reviewable(reader)
     robot = _is_robot(reader)
+    keys: list[tuple] = []
     columns = ["sample_id", "object", "status", "reasons", "candidates", "provenance"]
-    columns += ["dataset", "annotated_camera", "episode_id", "frame_index"] if robot else [
-        "source", "camera"]
+    columns += ["dataset", "annotated_camera", "episode_id", "frame_index", "keyframe",
+                "box"] if robot else ["source", "camera"]
     items = []
     for index, row in enumerate(reader.iter_rows(columns=columns)):
         items.append(QueueItem(
@@ -112,8 +185,24 @@ def read_items(reader: ShardReader) -> list[QueueItem]:
             score=_score(row),
             episode_id=row.get("episode_id"),
             frame_index=row.get("frame_index"),
+            keyframe=bool(row.get("keyframe")),
         ))
-    return items
+        if robot and row.get("keyframe"):
+            keys.append((row["episode_id"], row["frame_index"], index, row["sample_id"],
+                         row["box"] is not None, row["status"] != "needs_review"))
+    if not robot:
+        return items
+    by_episode: dict[str, list[tuple]] = {}
+    for key in keys:
+        by_episode.setdefault(key[0], []).append(key[1:])
+    episodes = {}
+    for item in items:
+        if item.episode_id not in episodes:
+            found = sorted(by_episode.get(item.episode_id, []))
+            episodes[item.episode_id] = EpisodeKeyframes(item.episode_id, *(
+                tuple(column) for column in zip(*found, strict=True))) if found else \
+                EpisodeKeyframes(item.episode_id)
+    return [replace(item, keyframes=episodes[item.episode_id]) for item in items]
 
 
 def _passes(item: QueueItem, spec: QueueSpec, *, reasons: bool = True) -> bool:
@@ -136,10 +225,32 @@ def _selected(item: QueueItem, spec: QueueSpec) -> bool:
     return True
 
 
+def _rank(item: QueueItem) -> tuple[float, int]:
+    return (-1.0 if item.score is None else item.score, item.index)
+
+
+def _ordered(chosen: list[QueueItem]) -> list[QueueItem]:
+    """Lowest score first; robot steps by episode (its lowest-scoring keyframe; a propagated
+    step has no score of its own), keyframes first."""
+    first: dict[object, tuple[float, int]] = {}
+    for item in sorted(chosen, key=lambda it: it.propagated):
+        group = item.episode_id if item.episode_id is not None else ("row", item.index)
+        if item.propagated and group in first:
+            continue
+        first[group] = min(first.get(group, _rank(item)), _rank(item))
+
+    def key(item: QueueItem):
+        group = item.episode_id if item.episode_id is not None else ("row", item.index)
+        if item.propagated:
+            return (first[group], 1, (item.frame_index or 0, item.index))
+        return (first[group], 0, _rank(item))
+
+    return sorted(chosen, key=key)
+
+
 def select(items: Sequence[QueueItem], spec: QueueSpec) -> list[QueueItem]:
     """The queue for ``spec``: selected rows lowest score first, spot checks mixed in."""
-    chosen = [it for it in items if _selected(it, spec) and _passes(it, spec)]
-    chosen.sort(key=lambda it: (-1.0 if it.score is None else it.score, it.index))
+    chosen = _ordered([it for it in items if _selected(it, spec) and _passes(it, spec)])
     if spec.sample_accepted <= 0:
         return chosen
     taken = {it.index for it in chosen}
@@ -178,6 +289,18 @@ class View:
 
 
 @dataclass(frozen=True)
+class Keyframe:
+    """One keyframe of a robot step's episode: the annotated camera's image as stored, and the
+    model's box there (None: not visible)."""
+
+    frame_index: int
+    sample_id: str
+    view: View
+    box: Box | None
+    status: str
+
+
+@dataclass(frozen=True)
 class ReviewSample:
     """A queue item with its row: the views, the candidates and the model's box.
 
@@ -194,6 +317,7 @@ class ReviewSample:
     model_box: Box | None
     has_truth: bool = False
     truth: Box | None = None
+    keyframes: tuple[Keyframe, ...] = ()
     width: int = field(init=False)
     height: int = field(init=False)
 
@@ -215,8 +339,32 @@ IMAGE_VIEW = "image"
 """The view name of an image row (its camera, if any, is shown in the prompt)."""
 
 
+KEYFRAME_COLUMNS = ("sample_id", "frame_index", "cameras", "images", "widths", "heights",
+                    "annotated_camera", "box", "status")
+
+
+def load_keyframes(reader: ShardReader, item: QueueItem) -> tuple[Keyframe, ...]:
+    """The keyframes of ``item``'s episode (none for an image row), read from ``reader``."""
+    episode = item.keyframes
+    if episode is None:
+        return ()
+    out = []
+    for index, sample_id in zip(episode.rows, episode.sample_ids, strict=True):
+        row = reader.row(index, columns=KEYFRAME_COLUMNS)
+        if row["sample_id"] != sample_id:
+            raise ReviewError(f"{reader.directory} changed while reviewing (row {index})")
+        camera = row["annotated_camera"]
+        if camera not in row["cameras"]:
+            continue
+        i = row["cameras"].index(camera)
+        view = View(camera, row["images"][i]["bytes"], row["widths"][i], row["heights"][i])
+        box = Box.model_validate(row["box"]) if row["box"] is not None else None
+        out.append(Keyframe(row["frame_index"], sample_id, view, box, row["status"]))
+    return tuple(out)
+
+
 def sample_from_record(record: AnnotatedImage | AnnotatedRobotStep, item: QueueItem,
-                       position: int) -> ReviewSample:
+                       position: int, keyframes: tuple[Keyframe, ...] = ()) -> ReviewSample:
     if isinstance(record, AnnotatedRobotStep):
         if record.annotated_camera is None:
             raise ReviewError(f"robot step {record.sample_id} has no annotated camera to review")
@@ -232,26 +380,32 @@ def sample_from_record(record: AnnotatedImage | AnnotatedRobotStep, item: QueueI
     return ReviewSample(item=item, position=position, record=record, views=views,
                         annotated=annotated, candidates=tuple(record.candidates),
                         model_box=record.box, has_truth=truth is not None,
-                        truth=truth.modal if truth is not None else None)
+                        truth=truth.modal if truth is not None else None, keyframes=keyframes)
 
 
-def load_sample(reader: ShardReader, queue: Sequence[QueueItem], position: int) -> ReviewSample:
-    """The full row of queue entry ``position`` (reads one row group of the set)."""
+def load_sample(reader: ShardReader, queue: Sequence[QueueItem], position: int, *,
+                keyframes: bool = False) -> ReviewSample:
+    """The full row of queue entry ``position`` (reads one row group of the set), with its
+    episode's keyframes when ``keyframes`` (a robot step)."""
     item = queue[position]
     row = reader.row(item.index)
     if row["sample_id"] != item.sample_id:
         raise ReviewError(f"{reader.directory} changed while reviewing (row {item.index})")
-    return sample_from_record(reader.model.model_validate(row), item, position)
+    shown = load_keyframes(reader, item) if keyframes else ()
+    return sample_from_record(reader.model.model_validate(row), item, position, shown)
 
 
 class SampleLoader:
     """``load_sample`` with the last ``cache_groups`` row groups kept, so a queue that jumps
-    between row groups (lowest score first) re-reads none of them in a small set."""
+    between row groups (lowest score first) re-reads none of them in a small set; a robot
+    step comes with its episode's keyframes, read once while the queue stays in the episode."""
 
     def __init__(self, reader: ShardReader, queue: Sequence[QueueItem],
-                 cache_groups: int = 3) -> None:
+                 cache_groups: int = 3, *, keyframes: bool = True) -> None:
         self.reader, self.queue, self.cache_groups = reader, queue, max(1, cache_groups)
+        self.keyframes = keyframes
         self._tables: OrderedDict[tuple[int, int], object] = OrderedDict()
+        self._episode: tuple[str | None, tuple[Keyframe, ...]] = (None, ())
 
     def __call__(self, position: int) -> ReviewSample:
         item = self.queue[position]
@@ -267,7 +421,15 @@ class SampleLoader:
         if data["sample_id"] != item.sample_id:
             raise ReviewError(f"{self.reader.directory} changed while reviewing "
                               f"(row {item.index})")
-        return sample_from_record(self.reader.model.model_validate(data), item, position)
+        return sample_from_record(self.reader.model.model_validate(data), item, position,
+                                  self._keyframes(item))
+
+    def _keyframes(self, item: QueueItem) -> tuple[Keyframe, ...]:
+        if not self.keyframes or item.keyframes is None:
+            return ()
+        if self._episode[0] != item.episode_id:
+            self._episode = (item.episode_id, load_keyframes(self.reader, item))
+        return self._episode[1]
 
 
 class Prefetcher:

@@ -6,7 +6,9 @@ or a file (``LineDecider``, for tests and automation) or the sim's ground truth
 it, "not visible" when the object is not in view). Every decision is fsynced to the corrections
 log before the next sample is shown, so killing the process loses nothing, and running the
 same command again starts after the last decision in force (skipped samples come round again
-at the end of that pass).
+at the end of that pass). A robot step propagated between keyframes is passed over once the
+keyframes beside it are decided (``queue.covered``: apply redoes it from them) and counts as
+decided; the terminal lists the episode's keyframes with each robot step.
 
 The commands (one key on a terminal; a word or its first letter in a script)::
 
@@ -31,7 +33,7 @@ import re
 import sys
 import time
 from abc import ABC, abstractmethod
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, TextIO
@@ -40,7 +42,14 @@ from ovla_data.errors import BoxError
 from ovla_data.records import Box, ReviewDecision
 from ovla_data.review.errors import CommandError, ReviewError
 from ovla_data.review.log import CorrectionsLog, changed_by, same_box
-from ovla_data.review.queue import Prefetcher, QueueItem, QueueSpec, ReviewSample, SampleLoader
+from ovla_data.review.queue import (
+    Prefetcher,
+    QueueItem,
+    QueueSpec,
+    ReviewSample,
+    SampleLoader,
+    covered,
+)
 from ovla_data.review.viewer import KEYS_HELP, ReviewViewer, describe
 
 if TYPE_CHECKING:
@@ -312,6 +321,26 @@ class KeyDecider(Decider):
             self.out.write(f"  ! {key!r} is not a key here; ? shows them\n")
 
 
+def keyframe_line(item: QueueItem, final: Mapping[str, ReviewDecision]) -> str:
+    """The episode's keyframes for the terminal: ``[5]`` is this step, ``0✓`` is decided.
+
+    Examples: ``episode episode_000000 · keyframes 0✓ [5] 9 · 5 is a keyframe``,
+    ``... · keyframes 0 5 9 · step 3 is propagated from 0 and 5``.
+    """
+    episode, frame = item.keyframes, item.frame_index
+    marks = []
+    for f, sample_id in zip(episode.frames, episode.sample_ids, strict=True):
+        mark = f"[{f}]" if f == frame else str(f)
+        marks.append(mark + ("✓" if sample_id in final else ""))
+    line = f"episode {item.episode_id} · keyframes {' '.join(marks) or 'none'}"
+    around = [episode.frames[k] for k in episode.around(frame)] if frame is not None else []
+    if item.keyframe:
+        return f"{line} · {frame} is a keyframe"
+    if around:
+        return f"{line} · step {frame} is propagated from {' and '.join(map(str, around))}"
+    return line
+
+
 def _xyxy(box: Box | None) -> tuple[float, float, float, float] | None:
     return None if box is None else (box.x1, box.y1, box.x2, box.y2)
 
@@ -382,7 +411,9 @@ class ReviewSession:
     # -- where to go --------------------------------------------------------------------
 
     def _decided(self, position: int) -> bool:
-        return self.queue[position].sample_id in self.log.final
+        """Decided, or a propagated step the decided keyframes beside it cover."""
+        item = self.queue[position]
+        return item.sample_id in self.log.final or covered(item, self.log.final)
 
     def _walk(self) -> list[int]:
         """Queue positions in visiting order: after the last decision in force, round once."""
@@ -401,7 +432,7 @@ class ReviewSession:
         return k
 
     def _count(self) -> int:
-        return sum(1 for it in self.queue if it.sample_id in self.log.final)
+        return sum(1 for k in range(len(self.queue)) if self._decided(k))
 
     def _progress(self) -> str:
         s = self.summary
@@ -474,9 +505,11 @@ class ReviewSession:
             lines.append("  no candidates: edit a box (e) or mark not visible (n)")
         if decision is not None:
             lines.append(f"  decision: {describe(decision)}")
+        if sample.is_robot and item.keyframes is not None:
+            lines.append("  " + keyframe_line(item, self.log.final))
         _write_line(self.out, "\n".join(lines))
         self.viewer.show(sample, total=len(self.queue), decision=decision,
-                         progress=self._progress())
+                         progress=self._progress(), decisions=self.log.final)
 
     def _visit(self, sample: ReviewSample, walk: list[int], cursor: int,
                pending: float | None) -> tuple[int | None, float | None]:
@@ -513,13 +546,13 @@ class ReviewSession:
     def _record(self, sample: ReviewSample, action: str, *, box: Box | None = None,
                 candidate: int | None = None, reason: str | None = None) -> ReviewDecision:
         s = self.summary
-        s.decided += sample.sample_id not in self.log.final
         decision = self.log.record(sample.sample_id, action, box=box, candidate=candidate,
                                    replaced=sample.model_box, reason=reason)
+        s.decided = self._count()
         s.this_session += 1
         s.actions[action] = s.actions.get(action, 0) + 1
         self.viewer.update(sample, total=len(self.queue), decision=decision,
-                           progress=self._progress())
+                           progress=self._progress(), decisions=self.log.final)
         _write_line(self.out, f"  -> {describe(decision)} · {self._progress()}")
         return decision
 
@@ -559,13 +592,12 @@ class ReviewSession:
                 _write_line(self.out, "  ! nothing to undo")
                 return None
             self.summary.undone += 1
-            in_queue = last.sample_id in self._positions
-            self.summary.decided -= in_queue and last.sample_id not in self.log.final
+            self.summary.decided = self._count()
             _write_line(self.out, f"  undid: {describe(last)} on {last.sample_id}")
             if last.sample_id == sample.sample_id:
                 self.viewer.update(sample, total=len(self.queue),
                                    decision=self.log.final.get(sample.sample_id),
-                                   progress=self._progress())
+                                   progress=self._progress(), decisions=self.log.final)
             position = self._positions.get(last.sample_id)
             if position is None:
                 _write_line(self.out, "  (that sample is not in this queue)")

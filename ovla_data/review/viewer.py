@@ -10,12 +10,18 @@ one). Entity paths:
   for accepted/corrected, magenta for a draft, red for a rejected model box; cleared for
   "not visible");
 - robot steps: ``cameras/<name>`` for every camera, the boxes under the annotated camera's;
+  the episode's keyframes as ``episode/keyframes/<frame>`` (the annotated camera's stored
+  image, logged once per episode, also on a ``frame`` timeline at its frame index) with
+  ``episode/keyframes/<frame>/box`` (the box in force there: the decision's, green, or the
+  model's, blue; red for a rejected one; thicker on the step being reviewed; re-logged only
+  when it changes, cleared for "not visible");
 - ``prompt``: an ``rr.TextDocument`` (markdown) with the object, status, reasons, the numbered
   candidates, the decision, progress and the keys.
 
 Two timelines: ``step`` counts display events (so the viewer, following the newest data, shows
 the sample in front of the reviewer, also after ``back``) and ``sample`` is the queue position.
-The blueprint has one 2D view per camera and the prompt panel.
+The blueprint has one 2D view per camera, for a robot step a row of keyframe views under them,
+and the prompt panel.
 
 Sinks: ``save`` streams to an ``.rrd`` (read back with ``read_rrd``/``rrd_boxes``); ``serve``
 starts the bundled ``rerun`` binary with ``--serve-web --bind 127.0.0.1`` (its own default,
@@ -33,7 +39,7 @@ import sys
 import tempfile
 import time
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from urllib.parse import quote
@@ -42,7 +48,7 @@ import numpy as np
 
 from ovla_data.records import Box, ReviewDecision
 from ovla_data.review.errors import ReviewError
-from ovla_data.review.queue import IMAGE_VIEW, ReviewSample
+from ovla_data.review.queue import IMAGE_VIEW, Keyframe, ReviewSample
 
 VIEWER_MODES = ("spawn", "serve", "save", "none")
 APPLICATION_ID = "ovla-data-review"
@@ -231,6 +237,20 @@ def _fmt(box: Box | None) -> str:
     return " ".join(f"{v:g}" for v in (round(c, 1) for c in _xyxy(box)))
 
 
+def _keyframe_state(keyframe: Keyframe, decision: ReviewDecision | None,
+                    here: bool) -> tuple:
+    """(xyxy or None, label, color, radius) of a keyframe's box in force."""
+    radius = 2.0 if here else 1.0
+    if decision is None:
+        box, word, color = keyframe.box, "model", CANDIDATE
+    elif decision.action == "reject":
+        box, word, color = decision.replaced or keyframe.box, "rejected", REJECTED
+    else:
+        box, word, color = decision.box, DECISION_WORDS[decision.action], DECIDED
+    xyxy = tuple(_xyxy(box)) if box is not None else None
+    return (xyxy, f"{keyframe.frame_index} {word}", color, radius)
+
+
 DECISION_WORDS = {"accept": "accepted", "choose": "chose", "edit": "edited",
                   "reject": "rejected", "not_visible": "not visible"}
 
@@ -261,6 +281,10 @@ def prompt_markdown(sample: ReviewSample, *, total: int, decision: ReviewDecisio
     if sample.is_robot:
         lines.append(f"episode `{record.episode_id}` frame {record.frame_index}: "
                      f"*{record.instruction}*")
+        if sample.keyframes:
+            frames = " ".join(f"**{k.frame_index}**" if k.frame_index == record.frame_index
+                              else str(k.frame_index) for k in sample.keyframes)
+            lines.append(f"keyframes {frames}")
     reasons = f" ({', '.join(item.reasons)})" if item.reasons else ""
     lines.append(f"status `{item.status}`{reasons}")
     current = decision.box if decision is not None else sample.model_box
@@ -290,8 +314,10 @@ class ReviewViewer:
         self.process = process
         self.save = save
         self._step = 0
-        self._views: tuple[str, ...] = ()
+        self._views: tuple = ()
         self._boxed: set[str] = set()
+        self._episode: str | None = None
+        self._keyframes: dict[int, tuple] = {}
         self.url = process.web_url if process else None
 
     @property
@@ -366,6 +392,12 @@ class ReviewViewer:
             views = [rrb.Spatial2DView(origin=f"cameras/{v.name}", name=v.name)
                      for v in sample.views]
             main = views[0] if len(views) == 1 else rrb.Grid(*views)
+            if sample.keyframes:
+                strip = [rrb.Spatial2DView(origin=self.keyframe_entity(k.frame_index),
+                                           name=f"keyframe {k.frame_index}")
+                         for k in sample.keyframes]
+                main = rrb.Vertical(main, rrb.Grid(*strip, grid_columns=min(len(strip), 8),
+                                                   name="keyframes"), row_shares=[3, 1])
         else:
             main = rrb.Spatial2DView(origin=IMAGE_VIEW, name="sample")
         return rrb.Blueprint(
@@ -380,19 +412,27 @@ class ReviewViewer:
         name = view or sample.annotated
         return IMAGE_VIEW if not sample.is_robot else f"cameras/{name}"
 
+    @staticmethod
+    def keyframe_entity(frame: int) -> str:
+        """The entity path of an episode's keyframe image (its box is under ``/box``)."""
+        return f"episode/keyframes/{frame}"
+
     def _tick(self, sample: ReviewSample) -> None:
         self._step += 1
         self.rec.set_time("step", sequence=self._step)
         self.rec.set_time("sample", sequence=sample.position)
 
     def show(self, sample: ReviewSample, *, total: int, decision: ReviewDecision | None = None,
-             draft: Box | None = None, progress: str = "") -> None:
-        """Log a sample: its images, the numbered candidates, any decision, the prompt."""
+             draft: Box | None = None, progress: str = "",
+             decisions: Mapping[str, ReviewDecision] | None = None) -> None:
+        """Log a sample: its images, the numbered candidates, any decision, the prompt, and for
+        a robot step its episode's keyframes (``decisions``: the final ones, by sample)."""
         if self.rec is None:
             return
         import rerun as rr
 
         views = tuple(v.name for v in sample.views) if sample.is_robot else (IMAGE_VIEW,)
+        views += tuple(k.frame_index for k in sample.keyframes)
         if views != self._views:
             self.rec.send_blueprint(self._blueprint(sample))
             self._views = views
@@ -405,17 +445,67 @@ class ReviewViewer:
             self.rec.log(f"{stale}/candidates", rr.Clear(recursive=False))
             self.rec.log(f"{stale}/decision", rr.Clear(recursive=False))
         self._boxed = {target}
+        self._log_keyframe_images(sample)
+        self._log_keyframe_boxes(sample, decision, decisions)
         self._log_boxes(sample, decision, draft)
         self._log_prompt(sample, total, decision, draft, progress)
 
     def update(self, sample: ReviewSample, *, total: int, decision: ReviewDecision | None,
-               draft: Box | None = None, progress: str = "") -> None:
+               draft: Box | None = None, progress: str = "",
+               decisions: Mapping[str, ReviewDecision] | None = None) -> None:
         """Re-log a sample's boxes and prompt after a decision or a nudge (not its images)."""
         if self.rec is None:
             return
         self._tick(sample)
+        self._log_keyframe_boxes(sample, decision, decisions)
         self._log_boxes(sample, decision, draft)
         self._log_prompt(sample, total, decision, draft, progress)
+
+    def _log_keyframe_images(self, sample: ReviewSample) -> None:
+        """The episode's keyframe images, once per episode (stale frames cleared)."""
+        import rerun as rr
+
+        episode = sample.record.episode_id if sample.is_robot and sample.keyframes else None
+        if episode == self._episode:
+            return
+        frames = {k.frame_index for k in sample.keyframes} if episode else set()
+        for stale in sorted(set(self._keyframes) - frames):
+            self.rec.log(self.keyframe_entity(stale), rr.Clear(recursive=True))
+        self._episode, self._keyframes = episode, {}
+        if episode is None:
+            return
+        for keyframe in sample.keyframes:
+            data = keyframe.view.data
+            self.rec.set_time("frame", sequence=keyframe.frame_index)
+            self.rec.log(self.keyframe_entity(keyframe.frame_index),
+                         rr.EncodedImage(contents=data, media_type=_media_type(data)))
+            self._keyframes[keyframe.frame_index] = ()
+        self.rec.disable_timeline("frame")
+
+    def _log_keyframe_boxes(self, sample: ReviewSample, decision: ReviewDecision | None,
+                            decisions: Mapping[str, ReviewDecision] | None) -> None:
+        """Each keyframe's box in force, logged only where it changed since last shown."""
+        import rerun as rr
+
+        if self._episode is None or not sample.is_robot:
+            return
+        decisions = decisions or {}
+        for keyframe in sample.keyframes:
+            here = keyframe.sample_id == sample.sample_id
+            decided = decision if here and decision is not None else decisions.get(
+                keyframe.sample_id)
+            state = _keyframe_state(keyframe, decided, here)
+            if self._keyframes.get(keyframe.frame_index) == state:
+                continue
+            self._keyframes[keyframe.frame_index] = state
+            entity = f"{self.keyframe_entity(keyframe.frame_index)}/box"
+            xyxy, label, color, radius = state
+            if xyxy is None:
+                self.rec.log(entity, rr.Clear(recursive=False))
+            else:
+                self.rec.log(entity, rr.Boxes2D(
+                    array=[list(xyxy)], array_format=rr.Box2DFormat.XYXY, labels=[label],
+                    colors=[color], radii=[radius]))
 
     def _log_boxes(self, sample: ReviewSample, decision: ReviewDecision | None,
                    draft: Box | None) -> None:

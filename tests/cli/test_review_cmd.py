@@ -92,6 +92,46 @@ def test_save_writes_the_rrd_beside_reviewed_by_default(tmp_path):
     assert custom.exit_code == 0 and (tmp_path / "mine.rrd").is_file()
 
 
+def _robot_episode(path):
+    """One robot episode of 6 steps: keyframes 0 (right) and 5 (wrong, reviewed first), 1-4
+    propagated."""
+    import numpy as np
+
+    from ovla_data.annotate_robot import propagate
+    from ovla_data.records import AnnotatedRobotStep
+
+    from factories import make_robot_step
+
+    keys = {0: np.array([2.0, 2.0, 10.0, 10.0]), 5: np.array([20.0, 12.0, 30.0, 22.0])}
+    rows = []
+    for t, (xyxy, origin) in enumerate(propagate(6, keys)):
+        box = Box.from_xyxy(xyxy)
+        rows.append(AnnotatedRobotStep(
+            **make_robot_step(0, t).model_dump(), box=box, box_origin=origin,
+            keyframe=t in keys, status="needs_review", reasons=["box_jump"],
+            candidates=[Candidate(box=box, score=0.2 if t else 0.3, query="apple")]
+            if t in keys else [],
+            provenance=Provenance(source="model", detector="fixed", prompt="apple")))
+    with ShardWriter(path, AnnotatedRobotStep, command="test") as writer:
+        writer.write_many(rows)
+    return path
+
+
+def test_a_reviewed_keyframe_re_propagates_the_steps_before_it(tmp_path):
+    annotated = _robot_episode(tmp_path / "robot")
+    out = tmp_path / "reviewed"
+    result = invoke_with("review", str(annotated), "--out", str(out), "--scripted", "-",
+                         "--viewer", "none", input="edit 7 2 15 10\naccept\n")
+    assert result.exit_code == 0, result.output
+    assert "keyframes 0 [5] · 5 is a keyframe" in result.output
+    assert "6/6 of the queue decided, 0 left" in result.output
+    assert "re-propagated 4 robot steps from the reviewed keyframes (corrected 4)" in \
+        result.output
+    boxes = {r.frame_index: r.box for r in ShardReader(out).iter_records()}
+    assert [boxes[t].x1 for t in range(6)] == [2, 3, 4, 5, 6, 7]
+    assert validate_shard_set(out).ok
+
+
 def test_help_has_an_example():
     result = invoke("review", "--help")
     assert result.exit_code == 0 and "Example: ovla-data review" in result.output

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from ovla_data.review.log import CorrectionsLog
-from ovla_data.review.queue import QueueSpec, build_queue, load_sample
+from ovla_data.review.queue import QueueSpec, SampleLoader, build_queue
 from ovla_data.review.session import LineDecider, ReviewSession
 from ovla_data.shards import ShardReader
 
@@ -32,7 +32,7 @@ def run_script(tmp_path) -> Callable[..., tuple]:
         queue = build_queue(reader, spec or QueueSpec())
         out = io.StringIO()
         with CorrectionsLog(log, reviewer=reviewer) as opened:
-            session = ReviewSession(queue, lambda k: load_sample(reader, queue, k), opened,
+            session = ReviewSession(queue, SampleLoader(reader, queue), opened,
                                     LineDecider(io.StringIO(script), "script", out=out),
                                     viewer=viewer, out=out)
             summary = session.run()

@@ -79,3 +79,43 @@ def standard_rows() -> list[AnnotatedImage]:
         make_row(4, score=None, candidates=0, reasons=("no_detection",), truth=TRUTH),
         make_row(5, status="auto", score=0.8, obj="pear", truth=TOP),
     ]
+
+
+KEYFRAME_BOXES = {0: (2.0, 2.0, 10.0, 10.0), 5: (20.0, 14.0, 30.0, 22.0),
+                  9: (12.0, 6.0, 20.0, 14.0)}
+"""The model's keyframe boxes of ``make_episode``: frame 5's is the wrong one."""
+KEYFRAME_SCORES = {0: 0.6, 5: 0.2, 9: 0.5}
+
+
+def make_episode(episode: int = 0, steps: int = 10, *,
+                 keyframes: dict[int, tuple[float, float, float, float] | None] | None = None,
+                 scores: dict[int, float] | None = None, status: str = "needs_review",
+                 ) -> list[AnnotatedRobotStep]:
+    """An annotated robot episode as annotate writes it: detected keyframes (default 0, 5, 9
+    with ``KEYFRAME_BOXES``), the steps between interpolated by ``propagate``."""
+    import numpy as np
+
+    from ovla_data.annotate_robot import propagate
+
+    keyframes = KEYFRAME_BOXES if keyframes is None else keyframes
+    scores = KEYFRAME_SCORES if scores is None else scores
+    boxes = propagate(steps, {t: None if b is None else np.array(b) for t, b in
+                              keyframes.items()})
+    rows = []
+    for t, (xyxy, origin) in enumerate(boxes):
+        step = make_robot_step(episode, t)
+        box = Box.from_xyxy(xyxy) if xyxy is not None else None
+        score = scores.get(t, 0.3) if t in keyframes else None
+        rows.append(AnnotatedRobotStep(
+            **step.model_dump(),
+            candidates=[Candidate(box=box, score=score, query="apple")]
+            if t in keyframes and box is not None else [],
+            box=box,
+            provenance=Provenance(source="model", detector="fixed", prompt="apple",
+                                  score=score) if box is not None else None,
+            status=status,
+            reasons=["box_jump"] if status == "needs_review" else [],
+            box_origin=origin,
+            keyframe=t in keyframes,
+        ))
+    return rows
