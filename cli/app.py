@@ -6,13 +6,17 @@ import typer
 
 from ovla_data import __version__
 from ovla_data.cli import (
+    add_object_cmd,
     annotate_cmd,
     capture,
+    demo_cmd,
     eval_cmd,
     export_cmd,
     inspect_cmd,
     mix_cmd,
+    preview_cmd,
     review_cmd,
+    stats_cmd,
     templates_cmd,
     validate_cmd,
 )
@@ -48,6 +52,7 @@ def root(
     ctx.meta["ovla_debug"] = debug
 
 
+app.command("demo")(demo_cmd.demo)
 app.add_typer(capture.app, name="capture")
 app.command("annotate")(annotate_cmd.annotate)
 app.command("eval")(eval_cmd.evaluate)
@@ -57,6 +62,9 @@ app.command("inspect")(inspect_cmd.inspect)
 app.command("validate")(validate_cmd.validate)
 app.command("mix")(mix_cmd.mix)
 app.command("export")(export_cmd.export)
+app.command("add-object")(add_object_cmd.add_object)
+app.command("preview")(preview_cmd.preview)
+app.command("stats")(stats_cmd.stats)
 
 
 def main() -> None:

@@ -396,8 +396,9 @@ class ReviewSession:
     def __init__(self, queue: Sequence[QueueItem], load: Callable[[int], ReviewSample],
                  log: CorrectionsLog, decider: Decider, *, viewer: ReviewViewer | None = None,
                  out: TextIO | None = None, clock: Callable[[], float] = time.perf_counter,
-                 ) -> None:
+                 until_boxed: bool = False) -> None:
         self.queue = list(queue)
+        self.until_boxed = until_boxed
         self.log = log
         self.decider = decider
         self.viewer = viewer or ReviewViewer()
@@ -460,7 +461,7 @@ class ReviewSession:
             _write_line(self.out, "every sample of the queue is decided")
         pending: float | None = None
         try:
-            while cursor < len(walk):
+            while cursor < len(walk) and not (self.until_boxed and self._boxed()):
                 position = walk[cursor]
                 sample = self._prefetch.get(position)
                 nxt = self._next_undecided(walk, cursor + 1)
@@ -476,6 +477,11 @@ class ReviewSession:
         finally:
             self._prefetch.close()
         return self._finish()
+
+    def _boxed(self) -> bool:
+        """A decision in force gives a box (the first exemplar of its object)."""
+        return any(d.box is not None and d.action in ("accept", "choose", "edit")
+                   for d in self.log.final.values())
 
     def _finish(self) -> SessionSummary:
         s = self.summary
@@ -689,11 +695,12 @@ def review(annotated: str | Path, out: str | Path, *, queue_spec: QueueSpec | No
            bind: str = "127.0.0.1", port: int | None = None, web_port: int | None = None,
            apply: bool = True, keep_rejected: bool = False, overwrite: bool = False,
            command: str | None = None, stdin: TextIO | None = None,
-           stdout: TextIO | None = None) -> ReviewRun:
+           stdout: TextIO | None = None, until_boxed: bool = False) -> ReviewRun:
     """Review ``annotated``: decisions from ``scripted`` (a file, ``-`` for stdin, ``truth``)
     or the keyboard, shown in ``viewer`` (spawn, serve, save, none; ``save`` adds an .rrd to
     any), logged to ``log_path`` (default beside ``out``); on quit, unless ``apply`` is off,
-    ``out`` is written from the log. Running it again resumes."""
+    ``out`` is written from the log. Running it again resumes. ``until_boxed`` stops at the
+    first decision that gives a box (add-object matches that crop in the other photos)."""
     from ovla_data.review.apply import apply_decisions, check_reviewed_output
     from ovla_data.review.log import default_log_path
     from ovla_data.review.queue import build_queue
@@ -717,7 +724,7 @@ def review(annotated: str | Path, out: str | Path, *, queue_spec: QueueSpec | No
                                       web_port=web_port, notify=notify)
             try:
                 session = ReviewSession(queue, SampleLoader(reader, queue), log, decider,
-                                        viewer=shown, out=stdout)
+                                        viewer=shown, out=stdout, until_boxed=until_boxed)
                 summary = session.run()
             finally:
                 url = shown.url
