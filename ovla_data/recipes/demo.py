@@ -115,8 +115,11 @@ def run_demo(out: str | Path, config: DemoConfig | None = None, *, overwrite: bo
     from ovla_data.report import render_preview
     from ovla_data.review import QueueSpec, review
 
+    from ovla_data.export.dexvla import require_h5py
+
     config = config or DemoConfig()
     out = Path(out).resolve()
+    require_h5py()  # the DexVLA export's, checked before any work
     bars = progress or no_progress
     start_recipe_dir(out, MARKER, "demo", overwrite=overwrite)
     report = DemoReport(out=str(out), config=asdict(config))
