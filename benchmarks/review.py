@@ -1,6 +1,6 @@
 """Review latency: time from a decision to the next sample being logged to the viewer.
 
-Run: python benchmarks/review.py [--rows 512] [--size 1280x720] [--think-ms 0]
+Run: python benchmarks/review.py [--rows 512] [--size 1280x720] [--think-ms 0] [--kind robot]
 
 Writes an annotated set of synthetic photo-like JPEGs (default 1280x720, four 128-row row
 groups, scores drawn at random so the lowest-confidence-first queue jumps between row groups),
@@ -10,6 +10,9 @@ corrections log's fsync and the next row's read only: the baseline), save (an .r
 and p95 of the seconds from a decision to the next sample logged, and the ratio to the
 baseline. ``--think-ms`` waits that long before each decision, as a person does, which gives
 the prefetcher time to read the next sample ahead. The goal is a p95 of at most 50 ms.
+``--kind robot`` reviews robot episodes instead (20 steps, three cameras, keyframes every 5
+steps, all needing review): each sample logs every camera, and an episode's first sample its
+keyframes too.
 """
 
 from __future__ import annotations
@@ -78,6 +81,43 @@ def write_set(path: Path, rows: int, width: int, height: int) -> int:
     return total // rows
 
 
+def write_robot_set(path: Path, rows: int, width: int, height: int) -> int:
+    from ovla_data.records import (
+        AnnotatedRobotStep,
+        Box,
+        Candidate,
+        Image,
+        Provenance,
+        make_sample_id,
+    )
+    from ovla_data.shards import ShardWriter
+
+    rng = np.random.default_rng(0)
+    base = gradient(width, height)
+    cameras = ["left", "right", "wrist"]
+    total = 0
+    with ShardWriter(path, AnnotatedRobotStep, command="benchmark") as writer:
+        for i in range(rows):
+            episode, frame = divmod(i, 20)
+            images = [photo_jpeg(width, height, 3 * i + k, base) for k in range(3)]
+            total += sum(len(d) for d in images)
+            keyframe = frame % 5 == 0 or frame == 19
+            score = float(rng.uniform(0.05, 0.5))
+            box = Box(x1=width * 0.2 + frame, y1=height * 0.2, x2=width * 0.6 + frame,
+                      y2=height * 0.7)
+            writer.write(AnnotatedRobotStep(
+                sample_id=make_sample_id("bench-robot", str(i)), dataset="bench",
+                episode_id=f"episode_{episode:06d}", frame_index=frame, timestamp=frame / 10,
+                instruction="move to the mug", object="mug", state=[0.0] * 5,
+                action=[0.0] * 5, cameras=cameras, images=[Image(bytes=d) for d in images],
+                widths=[width] * 3, heights=[height] * 3, annotated_camera="right",
+                candidates=[Candidate(box=box, score=score, query="mug")] if keyframe else [],
+                box=box, provenance=Provenance(source="model", detector="fixed", score=score),
+                status="needs_review", reasons=["low_score"], keyframe=keyframe,
+                box_origin="detected" if keyframe else "propagated"))
+    return total // (3 * rows)
+
+
 class Thinking:
     """A decider that waits ``seconds`` before each scripted decision, like a person."""
 
@@ -96,7 +136,7 @@ class Thinking:
 
 
 def run(annotated: Path, work: Path, viewer_mode: str, rows: int, width: int,
-        think: float) -> list[float]:
+        think: float, kind: str = "image") -> list[float]:
     from ovla_data.review.log import CorrectionsLog
     from ovla_data.review.queue import QueueSpec, SampleLoader, build_queue
     from ovla_data.review.session import LineDecider, ReviewSession
@@ -105,7 +145,8 @@ def run(annotated: Path, work: Path, viewer_mode: str, rows: int, width: int,
 
     reader = ShardReader(annotated)
     queue = build_queue(reader, QueueSpec())
-    commands = ["accept", "choose 2", f"edit 10 10 {width // 2} 300"]
+    commands = ["accept", "choose 2" if kind == "image" else "accept",
+                f"edit 10 10 {width // 2} 300"]
     script = "\n".join(commands[k % 3] for k in range(rows)) + "\n"
     save = work / f"{viewer_mode}.rrd" if viewer_mode == "save" else None
     viewer = ReviewViewer.open(viewer_mode, save=save, port=free_port(), web_port=free_port())
@@ -127,20 +168,23 @@ def main() -> None:
     parser.add_argument("--size", default="1280x720")
     parser.add_argument("--think-ms", type=float, default=0.0)
     parser.add_argument("--viewers", default="none,save,serve")
+    parser.add_argument("--kind", choices=("image", "robot"), default="image")
     args = parser.parse_args()
     width, height = (int(v) for v in args.size.split("x"))
     sys.path.insert(0, str(ROOT))
     with tempfile.TemporaryDirectory(prefix="ovla-review-bench-") as tmp:
         work = Path(tmp)
         start = time.perf_counter()
-        mean_bytes = write_set(work / "annotated", args.rows, width, height)
-        print(f"{args.rows} rows at {width}x{height}, JPEG {mean_bytes / 1024:.0f} KiB on "
-              f"average (written in {time.perf_counter() - start:.1f} s); think time "
+        writer = write_robot_set if args.kind == "robot" else write_set
+        mean_bytes = writer(work / "annotated", args.rows, width, height)
+        took = time.perf_counter() - start
+        print(f"{args.rows} {args.kind} rows at {width}x{height}, JPEG "
+              f"{mean_bytes / 1024:.0f} KiB on average (written in {took:.1f} s); think time "
               f"{args.think_ms:g} ms")
         baseline = None
         for mode in args.viewers.split(","):
             latencies = np.asarray(run(work / "annotated", work, mode, args.rows, width,
-                                       args.think_ms / 1000)) * 1000
+                                       args.think_ms / 1000, args.kind)) * 1000
             median = statistics.median(latencies)
             p95 = float(np.percentile(latencies, 95))
             baseline = baseline or median

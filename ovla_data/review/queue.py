@@ -343,14 +343,16 @@ KEYFRAME_COLUMNS = ("sample_id", "frame_index", "cameras", "images", "widths", "
                     "annotated_camera", "box", "status")
 
 
-def load_keyframes(reader: ShardReader, item: QueueItem) -> tuple[Keyframe, ...]:
-    """The keyframes of ``item``'s episode (none for an image row), read from ``reader``."""
+def load_keyframes(reader: ShardReader, item: QueueItem,
+                   row_of: Callable[[int], dict] | None = None) -> tuple[Keyframe, ...]:
+    """The keyframes of ``item``'s episode (none for an image row), read from ``reader``, or
+    by ``row_of(global index)`` (a loader's cached row groups)."""
     episode = item.keyframes
     if episode is None:
         return ()
     out = []
     for index, sample_id in zip(episode.rows, episode.sample_ids, strict=True):
-        row = reader.row(index, columns=KEYFRAME_COLUMNS)
+        row = row_of(index) if row_of else reader.row(index, columns=KEYFRAME_COLUMNS)
         if row["sample_id"] != sample_id:
             raise ReviewError(f"{reader.directory} changed while reviewing (row {index})")
         camera = row["annotated_camera"]
@@ -407,9 +409,9 @@ class SampleLoader:
         self._tables: OrderedDict[tuple[int, int], object] = OrderedDict()
         self._episode: tuple[str | None, tuple[Keyframe, ...]] = (None, ())
 
-    def __call__(self, position: int) -> ReviewSample:
-        item = self.queue[position]
-        file_index, group, row = self.reader.locate(item.index)
+    def _row(self, index: int) -> dict:
+        """Row ``index`` from the cached row groups (reading its group if not cached)."""
+        file_index, group, row = self.reader.locate(index)
         key = (file_index, group)
         table = self._tables.pop(key, None)
         if table is None:
@@ -417,7 +419,11 @@ class SampleLoader:
         self._tables[key] = table
         while len(self._tables) > self.cache_groups:
             self._tables.popitem(last=False)
-        data = table.slice(row, 1).to_pylist()[0]
+        return table.slice(row, 1).to_pylist()[0]
+
+    def __call__(self, position: int) -> ReviewSample:
+        item = self.queue[position]
+        data = self._row(item.index)
         if data["sample_id"] != item.sample_id:
             raise ReviewError(f"{self.reader.directory} changed while reviewing "
                               f"(row {item.index})")
@@ -428,7 +434,7 @@ class SampleLoader:
         if not self.keyframes or item.keyframes is None:
             return ()
         if self._episode[0] != item.episode_id:
-            self._episode = (item.episode_id, load_keyframes(self.reader, item))
+            self._episode = (item.episode_id, load_keyframes(self.reader, item, self._row))
         return self._episode[1]
 
 

@@ -190,11 +190,17 @@ def test_the_loader_reads_the_keyframes_once_per_episode(episode, monkeypatch):
     queue = build_queue(reader, QueueSpec(mode="all"))
     loader = SampleLoader(reader, queue)
     reads = []
-    real = reader.row
-    monkeypatch.setattr(reader, "row", lambda i, columns=None: reads.append(i) or real(
-        i, columns))
+    real = reader.read_row_group
+    monkeypatch.setattr(reader, "read_row_group", lambda f, g, columns=None: reads.append(
+        (f, g)) or real(f, g, columns))
     samples = [loader(k) for k in range(len(queue))]
-    assert len(reads) == 6, "three keyframes for each of the two episodes"
+    groups = {reader.locate(i)[:2] for i in range(len(reader))}
+    assert sorted(reads) == sorted(groups), "every row group read once, keyframes included"
+    by_episode = {}
+    for sample in samples:
+        by_episode.setdefault(sample.item.episode_id, set()).add(id(sample.keyframes))
+    assert len(by_episode) == 2 and all(len(v) == 1 for v in by_episode.values()), \
+        "the keyframes are loaded once per episode"
     assert [k.frame_index for k in samples[0].keyframes] == [0, 5, 9]
     kf5 = next(k for k in samples[0].keyframes if k.frame_index == 5)
     assert kf5.view.name == "right" and kf5.view.data[:2] == b"\xff\xd8"
