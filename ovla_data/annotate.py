@@ -376,6 +376,11 @@ def annotate(
 
         policy = KeyframePolicy.parse(keyframes)
         camera = camera or reader.manifest.info.get("annotated_camera")
+        cameras = reader.manifest.info.get("cameras")
+        if check_camera is not None and cameras and (
+                check_camera not in cameras or check_camera == camera):
+            raise AnnotateError(f"--check-camera {check_camera!r} must be another of this "
+                                f"set's cameras {cameras} (annotated: {camera!r})")
         stage_fn: Any = RobotAnnotateStage(source, spec, camera, policy, rules, top_k,
                                            threshold, interpolate, cache, check_camera)
         stage = Stage(episode_tasks(reader), stage_fn, AnnotatedRobotStep)

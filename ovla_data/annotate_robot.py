@@ -117,6 +117,15 @@ def _confident(result: KeyframeResult) -> np.ndarray | None:
     return result.box if result.box is not None and "low_score" not in result.reasons else None
 
 
+def _may_see(box: np.ndarray, calib_from, calib_to, width: int, height: int) -> bool:
+    """Whether the other camera could see what ``box`` holds (always, without calibration)."""
+    from ovla_data.cross_view import ray_enters
+
+    if calib_from is None or calib_to is None:
+        return True
+    return ray_enters(box, calib_from, calib_to, width, height)
+
+
 def _calibration(step: RobotStep, camera: str):
     """The camera's calibration at this step, from sim rows' truth; None for real data."""
     from ovla_data.cross_view import Calibration
@@ -266,10 +275,15 @@ class RobotAnnotateStage:
             step = steps[t]
             check = self._decide(step, other, self._detect(step, other, target, detector, cache))
             mine, theirs = _confident(result), _confident(check)
-            presence = (mine is not None and check.box is None) or (
-                theirs is not None and result.box is None)
+            calib_a, calib_b = _calibration(step, camera), _calibration(step, other)
+            i, j = step.cameras.index(camera), step.cameras.index(other)
+            presence = (
+                (mine is not None and check.box is None and _may_see(
+                    mine, calib_a, calib_b, step.widths[j], step.heights[j]))
+                or (theirs is not None and result.box is None and _may_see(
+                    theirs, calib_b, calib_a, step.widths[i], step.heights[i])))
             geometry = mine is not None and theirs is not None and views_disagree(
-                mine, theirs, _calibration(step, camera), _calibration(step, other))
+                mine, theirs, calib_a, calib_b)
             if presence or geometry:
                 result.reasons = sorted({*result.reasons, "camera_disagreement"})
                 result.status = "needs_review"

@@ -70,6 +70,15 @@ def _distance_to_polyline(point: np.ndarray, line: np.ndarray) -> float:
     return float(np.sqrt(((nearest - point) ** 2).sum(1)).min())
 
 
+def ray_enters(box_a: np.ndarray, calib_a: Calibration, calib_b: Calibration, width: int,
+               height: int) -> bool:
+    """Whether the viewing ray through A's box centre passes through B's image (width x height
+    pixels) at some depth: if not, B cannot be expected to see what A boxed."""
+    line = calib_b.project(calib_a.ray(*_centre(box_a)))
+    inside = (line[:, 0] >= 0) & (line[:, 0] < width) & (line[:, 1] >= 0) & (line[:, 1] < height)
+    return bool(inside.any())
+
+
 def epipolar_error(box_a: np.ndarray, calib_a: Calibration, box_b: np.ndarray,
                    calib_b: Calibration) -> float:
     """How far (in box diagonals of B) B's centre lies from the ray through A's centre."""

@@ -82,3 +82,14 @@ def test_the_check_camera_must_be_another_camera(episodes, tmp_path):
         annotate(episodes, tmp_path / "top", detector="sim-gt", check_camera="top",
                  use_cache=False, workers=1)
 
+
+
+def test_a_ray_that_never_enters_the_other_image():
+    from ovla_data.cross_view import ray_enters
+
+    left, right = _camera([-0.6, -0.8, 0.7]), _camera([0.6, -0.8, 0.7])
+    a = _box(left, [0.05, 0.1, 0.02])
+    assert ray_enters(a, _calib(left), _calib(right), 320, 240)
+    behind = PinholeCamera.from_fov(320, 240, 60.0, look_at(np.array([0.0, 3.0, 0.7]),
+                                                             np.array([0.0, 6.0, 0.7])))
+    assert not ray_enters(a, _calib(left), _calib(behind), 320, 240)

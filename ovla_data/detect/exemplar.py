@@ -355,7 +355,8 @@ class ExemplarDetector(Detector):
                 crops[obj].append(np.ascontiguousarray(crop[:, :, ::-1]))
         crops = {obj: found for obj, found in crops.items() if found}
         if not crops:
-            raise DetectorError(f"{path} has no accepted or corrected boxes to use as exemplars")
+            raise DetectorError(f"{path} has no {' or '.join(self.statuses)} boxes to use as "
+                                "exemplars")
         digest = hashlib.sha256()
         for obj in sorted(crops):
             for crop in crops[obj]:

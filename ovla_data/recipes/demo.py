@@ -12,6 +12,7 @@ writes its own shard set atomically under ``out``; ``demo.json``, written last, 
 from __future__ import annotations
 
 import io
+import math
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -28,6 +29,11 @@ from ovla_data.recipes.outputs import (
 )
 
 MARKER = "demo.json"
+ENTRIES = {"images", "episodes", "annotated-images", "annotated-episodes", "eval",
+           "reviewed-images", "reviewed-episodes", "reviewed-images.corrections.jsonl",
+           "reviewed-episodes.corrections.jsonl", "review-images.rrd", "review-episodes.rrd",
+           "preview-images.png", "preview-episodes.png", "mixed", "exports"}
+"""Everything the demo writes in its folder (``overwrite`` deletes nothing else)."""
 
 
 @dataclass(frozen=True)
@@ -50,6 +56,16 @@ class DemoConfig:
             raise RecipeError("the demo needs at least 1 image per object and 1 episode")
         if not 0.0 <= self.spot_check <= 1.0:
             raise RecipeError(f"--spot-check must be a share in [0, 1], got {self.spot_check}")
+        from ovla_data.mix.spec import parse_ratio
+        from ovla_data.templates import get_template
+
+        weights = parse_ratio(self.ratio)
+        if not all(math.isfinite(w) and w > 0 for w in weights):
+            raise RecipeError(f"--ratio needs two positive weights such as 10:1, got "
+                              f"{self.ratio!r}")
+        get_template(self.template)
+        if self.size is not None and min(self.size) < 16:
+            raise RecipeError(f"--size must be at least 16x16 pixels, got {self.size}")
 
 
 @dataclass
@@ -63,9 +79,6 @@ class DemoReport:
     pair: dict[str, str] = field(default_factory=dict)
     step: dict[str, str] = field(default_factory=dict)
     seconds: float = 0.0
-
-    def outputs(self) -> dict[str, str]:
-        return {s.name: s.out for s in self.stages}
 
 
 def _rendered_examples(mixed: Path, reviewed_images: Path, template: str
@@ -111,17 +124,16 @@ def run_demo(out: str | Path, config: DemoConfig | None = None, *, overwrite: bo
     from ovla_data.capture.sim.rig import load_rig
     from ovla_data.eval import evaluate, write_report
     from ovla_data.export import export
+    from ovla_data.export.dexvla import require_h5py
     from ovla_data.mix import mix, spec_from_flags
     from ovla_data.report import render_preview
     from ovla_data.review import QueueSpec, review
-
-    from ovla_data.export.dexvla import require_h5py
 
     config = config or DemoConfig()
     out = Path(out).resolve()
     require_h5py()  # the DexVLA export's, checked before any work
     bars = progress or no_progress
-    start_recipe_dir(out, MARKER, "demo", overwrite=overwrite)
+    start_recipe_dir(out, MARKER, "demo", ENTRIES, overwrite=overwrite)
     report = DemoReport(out=str(out), config=asdict(config))
     started = time.perf_counter()
     rig = load_rig()
@@ -220,6 +232,6 @@ def run_demo(out: str | Path, config: DemoConfig | None = None, *, overwrite: bo
 
     report.pair, report.step = _rendered_examples(mixed, reviewed["images"], config.template)
     report.seconds = round(time.perf_counter() - started, 2)
-    finish_recipe_dir(out, MARKER, report)
+    finish_recipe_dir(out, MARKER, "demo", report)
     return report
 

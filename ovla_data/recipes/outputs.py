@@ -1,13 +1,16 @@
 """What the recipes share: their output folder's life cycle, stage reports, progress bars.
 
 A recipe writes several shard sets under one folder. While it runs the folder holds
-``.recipe-running``; its summary JSON (``demo.json``, ``add-object.json``) is written last, so a
-folder without it is an interrupted run. Only such folders are ever deleted (``overwrite``).
+``.<recipe>-running``; its summary JSON (``demo.json``, ``add-object.json``, with ``recipe``
+naming it) is written last, so a folder without it is an interrupted run. ``overwrite``
+replaces only such a folder of the same recipe, and only when every entry in it is one the
+recipe writes; entries named in ``keep`` (add-object's corrections log) survive it.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from collections.abc import Callable, Iterator
 from contextlib import AbstractContextManager, contextmanager
@@ -16,8 +19,6 @@ from pathlib import Path
 from typing import Any
 
 from ovla_data.errors import OvlaError
-
-RUNNING = ".recipe-running"
 
 ProgressFactory = Callable[[str, int | None], AbstractContextManager[Callable[[int], None]]]
 """``(description, total) -> context manager yielding advance(n)``: how a caller shows bars."""
@@ -48,28 +49,60 @@ def no_progress(description: str, total: int | None) -> AbstractContextManager:
     return bar()
 
 
-def start_recipe_dir(out: Path, marker: str, command: str, *, overwrite: bool) -> None:
-    """Use an absent or empty folder; replace one this recipe made (finished or not) with
-    ``overwrite``; refuse anything else, so a recipe never deletes a user's files."""
+def running_marker(recipe: str) -> str:
+    return f".{recipe}-running"
+
+
+def _made_by(out: Path, marker: str, recipe: str) -> bool:
+    """Whether ``out`` holds a run of ``recipe``: its running marker, or its summary naming it."""
+    if (out / running_marker(recipe)).is_file():
+        return True
+    try:
+        return json.loads((out / marker).read_text(encoding="utf-8")).get("recipe") == recipe
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def start_recipe_dir(out: Path, marker: str, recipe: str, entries: set[str], *,
+                     overwrite: bool, keep: tuple[str, ...] = ()) -> None:
+    """Use an absent or empty folder; replace an earlier run of ``recipe`` (finished or not)
+    with ``overwrite`` when it holds nothing but ``entries`` (what the recipe writes), keeping
+    ``keep``; refuse anything else, so a recipe never deletes a user's files."""
     if out.exists() and not out.is_dir():
         raise RecipeError(f"{out} exists and is not a directory")
-    if out.exists() and any(out.iterdir()):
-        if not ((out / marker).is_file() or (out / RUNNING).is_file()):
-            raise RecipeError(f"{out} is not empty and was not made by ovla-data {command}: "
+    present = sorted(os.listdir(out)) if out.exists() else []
+    if present:
+        if not _made_by(out, marker, recipe):
+            raise RecipeError(f"{out} is not empty and was not made by ovla-data {recipe}: "
                               "choose a new or empty folder")
+        ours = entries | {marker, running_marker(recipe), ".cache", *keep}
+        foreign = [name for name in present if name not in ours]
+        if foreign:
+            raise RecipeError(f"{out} holds {foreign[0]!r}, which ovla-data {recipe} did not "
+                              "write: move it away, or choose another folder")
         if not overwrite:
-            raise RecipeError(f"{out} holds an earlier {command} run: pass --overwrite to "
-                              "replace it")
-        shutil.rmtree(out)
+            state = "an interrupted" if not (out / marker).is_file() else "an earlier"
+            raise RecipeError(f"{out} holds {state} ovla-data {recipe} run: pass --overwrite "
+                              "to redo it" + (f" ({', '.join(keep)} is kept)" if keep else ""))
+        for name in present:
+            if name in keep:
+                continue
+            path = out / name
+            if path.is_dir() and not path.is_symlink():
+                shutil.rmtree(path)
+            else:
+                path.unlink()
     out.mkdir(parents=True, exist_ok=True)
-    (out / RUNNING).write_text(f"ovla-data {command} is running or was interrupted\n")
+    (out / running_marker(recipe)).write_text(
+        f"ovla-data {recipe} is running or was interrupted\n")
 
 
-def finish_recipe_dir(out: Path, marker: str, report: Any) -> Path:
-    """Write the summary (a dataclass) atomically and drop the running marker."""
+def finish_recipe_dir(out: Path, marker: str, recipe: str, report: Any) -> Path:
+    """Write the summary (a dataclass, plus ``recipe``) atomically; drop the running marker."""
     from ovla_data.shards import write_atomic
 
     shutil.rmtree(out / ".cache", ignore_errors=True)
-    write_atomic(out / marker, json.dumps(asdict(report), indent=2) + "\n")
-    (out / RUNNING).unlink(missing_ok=True)
+    data = {"recipe": recipe, **asdict(report)}
+    write_atomic(out / marker, json.dumps(data, indent=2) + "\n")
+    (out / running_marker(recipe)).unlink(missing_ok=True)
     return out / marker

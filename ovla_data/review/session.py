@@ -695,12 +695,15 @@ def review(annotated: str | Path, out: str | Path, *, queue_spec: QueueSpec | No
            bind: str = "127.0.0.1", port: int | None = None, web_port: int | None = None,
            apply: bool = True, keep_rejected: bool = False, overwrite: bool = False,
            command: str | None = None, stdin: TextIO | None = None,
-           stdout: TextIO | None = None, until_boxed: bool = False) -> ReviewRun:
+           stdout: TextIO | None = None, until_boxed: bool = False,
+           decider: Decider | None = None) -> ReviewRun:
     """Review ``annotated``: decisions from ``scripted`` (a file, ``-`` for stdin, ``truth``)
     or the keyboard, shown in ``viewer`` (spawn, serve, save, none; ``save`` adds an .rrd to
     any), logged to ``log_path`` (default beside ``out``); on quit, unless ``apply`` is off,
     ``out`` is written from the log. Running it again resumes. ``until_boxed`` stops at the
-    first decision that gives a box (add-object matches that crop in the other photos)."""
+    first decision that gives a box (add-object matches that crop in the other photos);
+    ``decider`` (kept open: the caller's) replaces ``scripted``, so two sessions can read one
+    script in turn."""
     from ovla_data.review.apply import apply_decisions, check_reviewed_output
     from ovla_data.review.log import default_log_path
     from ovla_data.review.queue import build_queue
@@ -717,7 +720,8 @@ def review(annotated: str | Path, out: str | Path, *, queue_spec: QueueSpec | No
     def notify(text: str) -> None:
         _write_line(stdout, text)
 
-    decider = make_decider(scripted, stdin, stdout)
+    own_decider = decider is None
+    decider = decider if decider is not None else make_decider(scripted, stdin, stdout)
     try:
         with CorrectionsLog(log_path, reviewer=reviewer or default_reviewer()) as log:
             shown = ReviewViewer.open(viewer, save=save, bind=bind, port=port,
@@ -730,7 +734,8 @@ def review(annotated: str | Path, out: str | Path, *, queue_spec: QueueSpec | No
                 url = shown.url
                 shown.close()
     finally:
-        decider.close()
+        if own_decider:
+            decider.close()
     run = ReviewRun(summary, log_path, viewer_url=url, rrd=Path(save) if save else None)
     if apply:
         run.applied = apply_decisions(annotated, log_path, out, keep_rejected=keep_rejected,

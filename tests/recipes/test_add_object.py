@@ -191,3 +191,62 @@ def test_photos_with_no_accepted_box(tmp_path, base):
     with pytest.raises(RecipeError, match="has an accepted box"):
         add_object(folder, tmp_path / "new", object_name="wall", base=base, yes=True,
                    workers=1)
+
+
+@pytest.mark.parametrize(("replay", "weights"), [
+    (0.333, [0.123, 0.457, 0.999]), (0.5, [10, 1]), (0.9, [3, 7]), (0.01, [1000, 1])])
+def test_replay_weights_keep_the_period_short(replay, weights):
+    from ovla_data.recipes.add_object import MAX_WEIGHT_TOTAL, replay_weights
+
+    got = replay_weights(replay, weights)
+    assert all(isinstance(w, int) and w >= 1 for w in got)
+    assert sum(got) <= MAX_WEIGHT_TOTAL
+    for w, g in zip(weights, got[1:], strict=True):  # each share within rounding of its target
+        assert abs(g / sum(got) - replay * w / sum(weights)) <= 2 / MAX_WEIGHT_TOTAL
+
+
+@pytest.mark.parametrize(("replay", "message"), [(0.0001, "below 0.001"),
+                                                 (0.9996, "no room for the new pairs")])
+def test_replay_shares_that_round_away(replay, message):
+    from ovla_data.recipes.add_object import replay_weights
+
+    with pytest.raises(RecipeError, match=message):
+        replay_weights(replay, [10, 1])
+
+
+def test_inputs_inside_out_and_an_interrupted_run(photos, base, tmp_path):
+    import shutil
+
+    folder, _ = photos
+    out = tmp_path / "new"
+    inside = out / "photos"
+    shutil.copytree(folder, inside)
+    with pytest.raises(RecipeError, match="lies inside --out"):
+        add_object(inside, out, object_name="poster", base=base, yes=True)
+    shutil.rmtree(out)
+    out.mkdir()
+    (out / ".add-object-running").write_text("interrupted")
+    (out / "captures").mkdir()
+    (out / "corrections.jsonl").write_text("")
+    with pytest.raises(RecipeError, match="interrupted ovla-data add-object run"):
+        add_object(folder, out, object_name="poster", base=base, yes=True)
+    add_object(folder, out, object_name="poster", base=base, yes=True, overwrite=True,
+               workers=1)
+    assert (out / "corrections.jsonl").exists() and (out / "add-object.json").is_file()
+
+
+def test_a_relative_base_path_resolves_from_the_mixed_manifest(photos, tmp_path, monkeypatch):
+    from ovla_data.mix import mix
+
+    folder, _ = photos
+    monkeypatch.chdir(tmp_path)
+    write_robot(tmp_path / "robot", [6])
+    write_images(tmp_path / "vl", 3)
+    mix(spec_dict(__import__("pathlib").Path("robot"), __import__("pathlib").Path("vl")),
+        tmp_path / "mixed", workers=1)
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    report = add_object(folder, tmp_path / "new", object_name="poster", base=tmp_path / "mixed",
+                        yes=True, workers=1)
+    assert report.counts["base-robot"] > 0

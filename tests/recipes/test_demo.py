@@ -2,6 +2,7 @@ import json
 
 import pytest
 
+from ovla_data.errors import OvlaError
 from ovla_data.recipes import DemoConfig, RecipeError, run_demo
 from ovla_data.shards import ShardReader
 from ovla_data.validate import validate_shard_set
@@ -49,7 +50,8 @@ def test_exports_eval_and_review_logs(demo):
     summary = json.loads((out / "demo.json").read_text())
     assert [s["name"] for s in summary["stages"]][:2] == ["capture images", "capture episodes"]
     assert set(summary["recall"]) == {"images", "episodes"}
-    assert not (out / ".recipe-running").exists() and not (out / ".cache").exists()
+    assert not (out / ".demo-running").exists() and not (out / ".cache").exists()
+    assert summary["recipe"] == "demo"
 
 
 def test_the_rrd_holds_every_reviewed_image_and_its_decision(demo):
@@ -91,7 +93,7 @@ def test_refuses_a_folder_it_did_not_make(tmp_path):
 def test_an_earlier_demo_needs_overwrite(tmp_path):
     out = tmp_path / "demo"
     (out).mkdir()
-    (out / ".recipe-running").write_text("interrupted")
+    (out / ".demo-running").write_text("interrupted")
     (out / "images").mkdir()
     with pytest.raises(RecipeError, match="pass --overwrite"):
         run_demo(out, DemoConfig(images_per_object=1, episodes=1, steps=2, size=(64, 48),
@@ -116,3 +118,32 @@ def test_contact_sheets_of_the_reviewed_sets(demo):
         sheet = cv2.imread(str(out / name))
         assert sheet is not None and sheet.shape[0] > 100 and sheet.shape[1] > 400, name
         assert sheet.std() > 20, f"{name} looks blank"
+
+
+def test_overwrite_never_deletes_what_the_demo_did_not_write(tmp_path):
+    config = DemoConfig(images_per_object=1, episodes=1, steps=2, size=(64, 48), workers=1)
+    out = tmp_path / "demo"
+    out.mkdir()
+    (out / ".demo-running").write_text("interrupted")
+    (out / "thesis.tex").write_text("mine")
+    with pytest.raises(RecipeError, match="holds 'thesis.tex', which ovla-data demo did not"):
+        run_demo(out, config, overwrite=True)
+    assert (out / "thesis.tex").read_text() == "mine"
+    stray = tmp_path / "stray"
+    stray.mkdir()
+    (stray / "demo.json").write_text('{"mine": true}')
+    with pytest.raises(RecipeError, match="was not made by ovla-data demo"):
+        run_demo(stray, config, overwrite=True)
+    assert (stray / "demo.json").is_file()
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / ".add-object-running").write_text("interrupted")
+    with pytest.raises(RecipeError, match="was not made by ovla-data demo"):
+        run_demo(other, config, overwrite=True)
+
+
+@pytest.mark.parametrize(("kwargs", "message"), [({"ratio": "10:0"}, "ratio"),
+                                                 ({"template": "nope"}, "nope")])
+def test_bad_ratio_or_template_fail_before_any_work(kwargs, message):
+    with pytest.raises(OvlaError, match=message):
+        DemoConfig(**kwargs)

@@ -190,3 +190,22 @@ def test_single_keys_on_a_terminal(annotated):
         decider.close()
     os.close(master)
     assert "'z' is not a key here" in out.getvalue()
+
+
+def test_until_boxed_stops_at_the_first_box_and_one_decider_serves_two_passes(annotated,
+                                                                              tmp_path):
+    from ovla_data.review import review
+    from ovla_data.review.log import final_decisions
+    from ovla_data.review.session import LineDecider
+
+    decider = LineDecider(io.StringIO("reject\naccept\nreject\nreject\nreject\n"), "script")
+    log = tmp_path / "log.jsonl"
+    first = review(annotated, tmp_path / "reviewed", log_path=log, decider=decider,
+                   apply=False, until_boxed=True, reviewer="ana", stdout=io.StringIO())
+    actions = [d.action for d in final_decisions(log).values()]
+    assert sorted(actions) == ["accept", "reject"] and first.session.this_session == 2
+    second = review(annotated, tmp_path / "reviewed", log_path=log, decider=decider,
+                    reviewer="ana", stdout=io.StringIO())
+    actions = sorted(d.action for d in final_decisions(log).values())
+    assert actions.count("accept") == 1, "the second pass re-read the script from its start"
+    assert second.applied is not None and second.session.this_session >= 1
