@@ -38,3 +38,14 @@ def shard_set_factory(tmp_path: Path) -> Callable[..., Path]:
         return out
 
     return factory
+
+
+@pytest.fixture(scope="session")
+def sim_episodes(tmp_path_factory) -> Path:
+    """Two scripted sim episodes of 8 steps at 96x72 (left, right, wrist cameras)."""
+    from ovla_data.capture.sim.episodes import capture_sim_episodes
+    from ovla_data.capture.sim.rig import load_rig
+
+    out = tmp_path_factory.mktemp("sim-episodes") / "episodes"
+    capture_sim_episodes(out, load_rig(), episodes=2, steps=8, seed=1, size=(96, 72), workers=1)
+    return out

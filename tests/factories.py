@@ -14,6 +14,7 @@ from ovla_data.records import (
     Image,
     Provenance,
     RobotStep,
+    SimTruth,
     make_sample_id,
 )
 
@@ -80,3 +81,10 @@ def make_robot_step(episode: int, frame: int) -> RobotStep:
     )
 
 
+
+
+def sim_truth(obj: str, modal: Box | None) -> SimTruth:
+    """Sim ground truth of ``obj`` with the visible box ``modal`` (None: not visible)."""
+    return SimTruth(object=obj, modal=modal, visibility=1.0 if modal else 0.0,
+                    intrinsics=[50.0, 50.0, 32.0, 24.0], world_from_camera=[0.0] * 16,
+                    world_from_object=[0.0] * 16)

@@ -6,8 +6,6 @@ from typer.testing import CliRunner
 
 from ovla_data.annotate import AnnotateError, annotate
 from ovla_data.annotate_robot import KeyframePolicy, propagate
-from ovla_data.capture.sim.episodes import capture_sim_episodes
-from ovla_data.capture.sim.rig import load_rig
 from ovla_data.cli.app import app
 from ovla_data.records import RobotStep
 from ovla_data.shards import ShardReader, ShardWriter
@@ -47,10 +45,8 @@ def test_propagate_interpolates_carries_and_never_invents():
 
 
 @pytest.fixture(scope="module")
-def episodes(tmp_path_factory):
-    out = tmp_path_factory.mktemp("robot") / "episodes"
-    capture_sim_episodes(out, load_rig(), episodes=2, steps=8, seed=1, size=(96, 72), workers=1)
-    return out
+def episodes(sim_episodes):
+    return sim_episodes
 
 
 def test_sim_episodes_get_keyframes_and_propagation(episodes, tmp_path):

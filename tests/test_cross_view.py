@@ -42,13 +42,8 @@ def test_presence_and_missing_calibration():
 
 
 @pytest.fixture(scope="module")
-def episodes(tmp_path_factory):
-    from ovla_data.capture.sim.episodes import capture_sim_episodes
-    from ovla_data.capture.sim.rig import load_rig
-
-    out = tmp_path_factory.mktemp("robot") / "episodes"
-    capture_sim_episodes(out, load_rig(), episodes=2, steps=8, seed=1, size=(96, 72), workers=1)
-    return out
+def episodes(sim_episodes):
+    return sim_episodes
 
 
 def test_consistent_sim_views_pass_the_check(episodes, tmp_path):

@@ -12,11 +12,10 @@ from ovla_data.records import (
     Candidate,
     CapturedImage,
     Provenance,
-    SimTruth,
 )
 from ovla_data.shards import ShardWriter
 
-from factories import make_captured, make_robot_step
+from factories import make_captured, make_robot_step, sim_truth
 
 TOP = Box(x1=16, y1=12, x2=48, y2=36)
 """The top candidate and chosen box on the 64x48 images: a quarter of the image, 32x24 px."""
@@ -25,12 +24,6 @@ EDIT = Box(x1=0, y1=0, x2=48, y2=40)
 """A box a person drew (no candidate equals it): 0.625 of the image, 48x40 px."""
 ROBOT_BOX = Box(x1=4, y1=4, x2=24, y2=18)
 """The target's box on the 32x24 robot frames."""
-
-
-def _truth(obj: str, modal: Box | None) -> SimTruth:
-    return SimTruth(object=obj, modal=modal, visibility=1.0 if modal else 0.0,
-                    intrinsics=[50.0, 50.0, 32.0, 24.0], world_from_camera=[0.0] * 16,
-                    world_from_object=[0.0] * 16)
 
 
 def image_row(i: int, obj: str, status: str, score: float | None, *, reasons=(),
@@ -94,7 +87,7 @@ def sim_rows() -> list[CapturedImage]:
     rows = []
     for i, obj in enumerate(("mug", "bowl", "mug", "bowl")):
         base = make_captured(10 + i, obj=obj)
-        rows.append(base.model_copy(update={"source": "sim", "truth": _truth(obj, TOP)}))
+        rows.append(base.model_copy(update={"source": "sim", "truth": sim_truth(obj, TOP)}))
     return rows
 
 

@@ -11,21 +11,14 @@ from ovla_data.records import (
     Box,
     Candidate,
     Provenance,
-    SimTruth,
 )
 from ovla_data.shards import ShardWriter
 
-from factories import make_captured, make_robot_step
+from factories import make_captured, make_robot_step, sim_truth
 
 TOP = Box(x1=16, y1=12, x2=48, y2=36)
 SECOND = Box(x1=4, y1=4, x2=20, y2=20)
 TRUTH = Box(x1=17, y1=12, x2=47, y2=37)
-
-
-def sim_truth(obj: str, modal: Box | None) -> SimTruth:
-    return SimTruth(object=obj, modal=modal, visibility=1.0 if modal else 0.0,
-                    intrinsics=[50.0, 50.0, 32.0, 24.0], world_from_camera=[0.0] * 16,
-                    world_from_object=[0.0] * 16)
 
 
 def make_row(i: int, *, status: str = "needs_review", score: float | None = 0.4,
