@@ -20,8 +20,23 @@ def test_help_lists_commands_with_an_example():
     assert "Example:" in result.stdout
 
 
+def _command_paths(group, prefix=()):
+    for name, command in group.commands.items():
+        if hasattr(command, "commands"):
+            yield from _command_paths(command, (*prefix, name))
+        else:
+            yield (*prefix, name)
+
+
 def test_every_command_has_help_with_an_example():
-    for args in (["templates", "list"], ["templates", "render"], ["inspect"], ["validate"]):
+    import typer
+
+    from ovla_data.cli.app import app
+
+    paths = list(_command_paths(typer.main.get_command(app)))
+    assert {("demo",), ("add-object",), ("preview",), ("stats",), ("capture", "sim"),
+            ("annotate",), ("review",), ("mix",), ("export",)} <= set(paths)
+    for args in paths:
         result = invoke(*args, "--help")
         assert result.exit_code == 0, result.output
         assert "Example:" in result.output, args
