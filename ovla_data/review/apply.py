@@ -15,12 +15,12 @@ box. The steps in between are redone with ``annotate_robot.propagate`` (interpol
 carried when annotate carried: the manifest's ``propagation``) where a person decided one of
 the two fixed keyframes beside them; steps between two model keyframes are left as annotate
 wrote them. A redone step keeps ``box_origin`` ``propagated`` (``none`` without a box), gets
-``human`` provenance from the latest decision beside it (``replaced``: its old box) and a reason
-``propagated from reviewed keyframes A, B`` (frame indices), and a status: ``accepted`` when its
-box did not move, ``corrected`` when it did, ``not_visible`` between two keyframes without a
-box; ``needs_review`` while a keyframe beside it is undecided, or when one side is visible and
-the other not (where the object appears is not known; the box is then None, reason
-``visibility_change``, and review shows that step).
+``propagation`` provenance (a ``model`` source naming the latest decision beside it;
+``replaced``: its old box) and a reason ``propagated from reviewed keyframes A, B`` (frame
+indices). No person looked at it, so its status is ``auto`` (never ``accepted``, which eval
+takes for a person's truth); ``needs_review`` while a keyframe beside it is undecided, or when
+one side is visible and the other not (where the object appears is not known; the box is then
+None, reason ``visibility_change``, and review shows that step).
 
 REVIEWED is written under a temporary name beside it and swapped in by rename, so it is always
 either the previous complete set or the new one, never half written. A set that an earlier
@@ -181,17 +181,11 @@ def repropagate(steps: list[dict], final: Mapping[str, ReviewDecision], *,
             continue
         xyxy, origin = boxes[t]
         box = Box.from_xyxy(xyxy) if xyxy is not None else None
-        old = Box.model_validate(row["box"]) if row["box"] is not None else None
         change = len({fixed[f] is not None for f in beside}) > 1
         reason = "visibility_change" if change else None
         if change:
             box, origin = None, "none"
-        if change or not all(settled[f] for f in beside):
-            status = "needs_review"
-        elif box is None:
-            status = "not_visible"
-        else:
-            status = "accepted" if same_box(box, old) else "corrected"
+        status = "needs_review" if change or not all(settled[f] for f in beside) else "auto"
         latest = max(decided, key=lambda d: d.decided_at)
         out[row["sample_id"]] = Redone(box, origin, status, latest, tuple(
             steps[f]["frame_index"] for f in beside), reason)
@@ -199,10 +193,16 @@ def repropagate(steps: list[dict], final: Mapping[str, ReviewDecision], *,
 
 
 def redone_row(record: AnnotatedRobotStep, redone: Redone) -> AnnotatedRobotStep:
-    """``record`` re-propagated: the new box, origin and status, human provenance from the
-    decision beside it (replacing the step's old box) and a reason naming the keyframes."""
-    provenance = human_provenance(record, redone.decision).model_copy(
-        update={"replaced": record.box, "score": None})
+    """``record`` re-propagated: the new box, origin and status, and a reason naming the
+    keyframes. No person looked at the step, so its status is ``auto`` (or ``needs_review``)
+    and its provenance is ``propagation`` (a ``model`` source) from the reviewed keyframes,
+    naming the latest decision beside it and the box it replaces; eval never takes it for a
+    person's truth."""
+    decision = redone.decision
+    provenance = Provenance(source="model", detector="propagation",
+                            model_id="reviewed keyframes", prompt=record.object,
+                            reviewer=decision.reviewer, decided_at=decision.decided_at,
+                            replaced=record.box)
     reasons = [r for r in record.reasons if not r.startswith("propagated from reviewed")]
     reasons.append("propagated from reviewed keyframes "
                    + ", ".join(str(f) for f in redone.frames))

@@ -125,7 +125,7 @@ def test_a_reviewed_keyframe_re_propagates_the_steps_before_it(tmp_path):
     assert result.exit_code == 0, result.output
     assert "keyframes 0 [5] · 5 is a keyframe" in result.output
     assert "6/6 of the queue decided, 0 left" in result.output
-    assert "re-propagated 4 robot steps from the reviewed keyframes (corrected 4)" in \
+    assert "re-propagated 4 robot steps from the reviewed keyframes (auto 4)" in \
         result.output
     boxes = {r.frame_index: r.box for r in ShardReader(out).iter_records()}
     assert [boxes[t].x1 for t in range(6)] == [2, 3, 4, 5, 6, 7]

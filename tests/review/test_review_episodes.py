@@ -85,14 +85,14 @@ def test_apply_interpolates_from_the_fixed_keyframe(episode, run_script, tmp_pat
     for t, xyxy in expected.items():
         row = steps[t]
         np.testing.assert_allclose(_xyxy(row.box), xyxy, atol=1e-9, err_msg=f"step {t}")
-        assert (row.status, row.box_origin, row.keyframe) == ("corrected", "propagated", False)
-        assert row.provenance.source == "human" and row.provenance.reviewer == "ana"
-        assert row.provenance.replaced is not None and row.provenance.detector == "fixed"
+        assert (row.status, row.box_origin, row.keyframe) == ("auto", "propagated", False)
+        assert row.provenance.source == "model" and row.provenance.detector == "propagation"
+        assert row.provenance.reviewer == "ana" and row.provenance.replaced is not None
         pair = "0, 5" if t < 5 else "5, 9"
         assert f"propagated from reviewed keyframes {pair}" in row.reasons
     assert _xyxy(steps[5].box) == list(EDITED) and steps[5].status == "corrected"
     assert steps[0].status == steps[9].status == "accepted"
-    assert summary.propagated == {"corrected": 7} and summary.needs_review == 0
+    assert summary.propagated == {"auto": 7} and summary.needs_review == 0
 
 
 def test_an_episode_nobody_decided_is_written_as_annotated(episode, run_script, tmp_path):
@@ -127,11 +127,11 @@ def test_not_visible_keyframes_leave_no_stale_box(episode, run_script, tmp_path)
     apply_decisions(episode, log, tmp_path / "reviewed")
     got = _by_frame(tmp_path / "reviewed")
     for t in (3, 4, 5, 6, 7, 8, 9):
-        assert got[t].box is None and got[t].status == "not_visible", t
-        assert got[t].box_origin == "none", t
+        assert got[t].box is None and got[t].box_origin == "none", t
+        assert got[t].status == ("not_visible" if t in (3, 4, 5, 9) else "auto"), t
     assert [_xyxy(got[t].box) for t in (0, 1, 2)] == [[2, 2, 10, 10], [3, 3, 11, 11],
                                                       [4, 4, 12, 12]]
-    assert got[7].provenance.source == "human"
+    assert got[7].provenance.detector == "propagation" and got[4].provenance.source == "human"
 
 
 def test_without_the_steps_in_between_the_visibility_change_stays_to_review(episode,
@@ -157,7 +157,8 @@ def test_a_spot_checked_auto_episode_is_corrected_around_the_edit(tmp_path):
     apply_decisions(path, tmp_path / "c.jsonl", tmp_path / "reviewed")
     got = _by_frame(tmp_path / "reviewed")
     np.testing.assert_allclose(_xyxy(got[7].box), [10, 6, 18, 14])
-    assert {got[t].status for t in (1, 2, 3, 4, 6, 7, 8)} == {"corrected"}
+    assert {got[t].status for t in (1, 2, 3, 4, 6, 7, 8)} == {"auto"}
+    assert {got[t].provenance.detector for t in (1, 2, 3, 4, 6, 7, 8)} == {"propagation"}
     assert got[0].status == got[9].status == "auto"
 
 
