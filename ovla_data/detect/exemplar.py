@@ -372,9 +372,10 @@ class ExemplarDetector(Detector):
                 batch = [crop for _, crop in flat[start:start + self.batch_size]]
                 feats, feature_map = self._image_features(self._pixels(batch))
                 query, _, _ = self._owl._model.embed_image_query(feats, feature_map)
-                if query is None:
+                if query is None or query.shape[0] != len(batch):
+                    names = sorted({obj for obj, _ in flat[start:start + self.batch_size]})
                     raise DetectorError(f"model {self.model_id!r} found no query box in an "
-                                        f"exemplar crop of {path}")
+                                        f"exemplar crop of {', '.join(names)} in {path}")
                 embeds.append(query[:, 0])
         embeds_all = torch.cat(embeds)
         out, start = {}, 0

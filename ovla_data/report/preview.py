@@ -389,6 +389,11 @@ def render_preview(
     out = Path(out)
     if out.suffix.lower() != ".png":
         raise ReportError(f"--out {out} must be a .png file")
+    if out.is_dir():
+        raise ReportError(f"--out {out} is a directory: give the sheet's file name")
+    parent = next((p for p in out.parents if p.exists()), None)
+    if parent is not None and not parent.is_dir():
+        raise ReportError(f"--out {out}: {parent} is a file, not a folder")
     if per_object < 1 or max_rows < 1:
         raise ReportError("--per-object and --max-rows must be at least 1")
     if not 32 <= thumb <= 2048:

@@ -423,12 +423,13 @@ class SampleLoader:
 
     def __call__(self, position: int) -> ReviewSample:
         item = self.queue[position]
+        keyframes = self._keyframes(item)  # first: the step's own group stays the freshest
         data = self._row(item.index)
         if data["sample_id"] != item.sample_id:
             raise ReviewError(f"{self.reader.directory} changed while reviewing "
                               f"(row {item.index})")
         return sample_from_record(self.reader.model.model_validate(data), item, position,
-                                  self._keyframes(item))
+                                  keyframes)
 
     def _keyframes(self, item: QueueItem) -> tuple[Keyframe, ...]:
         if not self.keyframes or item.keyframes is None:

@@ -541,7 +541,8 @@ class ReviewSession:
             if isinstance(result, Box):
                 draft = result
                 self.viewer.update(sample, total=len(self.queue), decision=decision,
-                                   draft=draft, progress=self._progress())
+                                   draft=draft, progress=self._progress(),
+                                   decisions=self.log.final)
                 _write_line(self.out, "  draft: " + " ".join(f"{v:g}" for v in _xyxy(draft))
                             + " (a saves it)")
                 continue

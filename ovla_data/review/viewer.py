@@ -487,9 +487,8 @@ class ReviewViewer:
         """Each keyframe's box in force, logged only where it changed since last shown."""
         import rerun as rr
 
-        if self._episode is None or not sample.is_robot:
+        if self._episode is None or not sample.is_robot or decisions is None:
             return
-        decisions = decisions or {}
         for keyframe in sample.keyframes:
             here = keyframe.sample_id == sample.sample_id
             decided = decision if here and decision is not None else decisions.get(

@@ -237,3 +237,17 @@ def test_help_has_an_example(command):
     result = invoke(command, "--help")
     assert result.exit_code == 0, result.output
     assert f"Example: ovla-data {command}" in result.output
+
+
+def test_an_out_under_a_file_is_one_line_before_any_work(tmp_path):
+    from ovla_data.report import render_preview
+    from ovla_data.report.errors import ReportError
+
+    blocker = tmp_path / "somefile"
+    blocker.write_text("x")
+    with pytest.raises(ReportError, match="is a file, not a folder"):
+        render_preview(tmp_path / "missing-set", blocker / "sheet.png")
+    folder = tmp_path / "d.png"
+    folder.mkdir()
+    with pytest.raises(ReportError, match="is a directory"):
+        render_preview(tmp_path / "missing-set", folder)
