@@ -151,44 +151,14 @@ def evaluate(annotated: str | Path, *, truth: str | Path | None = None) -> EvalR
 
 
 def plot_report(report: EvalReport, path: str | Path) -> Path:
-    """A PNG of the IoU histogram and per-object recall@0.5 (drawn with OpenCV)."""
-    import cv2
+    """A PNG of the IoU histogram and per-object recall@0.5 (``ovla_data.report.plot``)."""
+    from ovla_data.report import plot
 
-    width, height, pad = 900, 420, 50
-    canvas = np.full((height, width, 3), 255, np.uint8)
-    font = cv2.FONT_HERSHEY_SIMPLEX
-    half = width // 2
-    cv2.putText(canvas, "IoU with ground truth", (pad, 30), font, 0.6, (0, 0, 0), 1)
-    counts = np.asarray(report.iou_histogram, dtype=np.float64)
-    top = max(counts.max(), 1.0)
-    bar_w = (half - 2 * pad) / len(counts)
-    base = height - pad
-    for i, count in enumerate(counts):
-        x0 = int(pad + i * bar_w)
-        y0 = int(base - (base - 60) * count / top)
-        color = (60, 60, 220) if i < 5 else (60, 170, 60)
-        cv2.rectangle(canvas, (x0 + 2, y0), (int(x0 + bar_w) - 2, base), color, -1)
-        cv2.putText(canvas, f"{IOU_BINS[i]:.1f}", (x0, base + 18), font, 0.35, (0, 0, 0), 1)
-        cv2.putText(canvas, str(int(count)), (x0 + 4, y0 - 4), font, 0.35, (0, 0, 0), 1)
-    cv2.putText(canvas, f"recall@0.5 per object (all: {report.recall_50:.2f})",
-                (half + pad // 2, 30), font, 0.6, (0, 0, 0), 1)
-    objects = list(report.per_object.items())
-    row_h = min(40, (height - 80) / max(1, len(objects)))
-    for i, (name, score) in enumerate(objects):
-        y = int(60 + i * row_h)
-        length = int((half - 3 * pad) * score.recall_50)
-        cv2.rectangle(canvas, (half + pad + 80, y), (half + pad + 80 + length,
-                      int(y + row_h * 0.7)), (200, 140, 40), -1)
-        cv2.putText(canvas, name[:14], (half + pad // 2, int(y + row_h * 0.55)), font, 0.4,
-                    (0, 0, 0), 1)
-        cv2.putText(canvas, f"{score.recall_50:.2f}", (half + pad + 86 + length,
-                    int(y + row_h * 0.55)), font, 0.4, (0, 0, 0), 1)
-    path = Path(path)
-    ok, buf = cv2.imencode(".png", canvas)
-    if not ok:
-        raise EvalError("the eval plot could not be encoded")
-    write_atomic(path, buf.tobytes())
-    return path
+    panels = [plot.histogram_panel("IoU with ground truth", report.iou_histogram, IOU_BINS),
+              plot.bar_panel(f"recall@0.5 per object (all: {report.recall_50:.2f})",
+                             [(name, score.recall_50)
+                              for name, score in report.per_object.items()], full=1.0)]
+    return plot.write_png(path, plot.grid(panels))
 
 
 def write_report(report: EvalReport, directory: str | Path) -> tuple[Path, Path]:

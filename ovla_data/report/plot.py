@@ -56,9 +56,10 @@ def _number(value: float) -> str:
 
 def bar_panel(title: str, items: Sequence[tuple[str, float]], *,
               size: tuple[int, int] = PANEL_SIZE, color: tuple[int, int, int] = BAR_COLOR,
-              limit: int = 14) -> np.ndarray:
-    """Horizontal bars, one per (label, value), largest scale first as given; at most
-    ``limit`` bars (the rest are summed into ``other``)."""
+              limit: int = 14, full: float | None = None) -> np.ndarray:
+    """Horizontal bars, one per (label, value), in the order given; at most ``limit`` bars
+    (the rest are summed into ``other``). A bar of value ``full`` (default: the largest) spans
+    the panel."""
     import cv2
 
     width, height = size
@@ -70,7 +71,7 @@ def bar_panel(title: str, items: Sequence[tuple[str, float]], *,
     if not items:
         put_text(canvas, "no data", (10, height // 2), color=GREY)
         return canvas
-    top = max(max(v for _, v in items), 1e-12)
+    top = full if full is not None else max(max(v for _, v in items), 1e-12)
     label_w = min(width // 3, max(text_width(k) for k, _ in items) + 16)
     value_w = max(text_width(_number(v)) for _, v in items) + 12
     row_h = min(30.0, (height - 40) / len(items))
