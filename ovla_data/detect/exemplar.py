@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -172,16 +172,21 @@ class ExemplarDetector(Detector):
 
     # -- exemplar crops -------------------------------------------------------------------------
 
-    def _reviewed_rows(self, path: Path) -> Iterator[tuple[str, dict[str, Any]]]:
-        """(object, row) of each row with a box whose status is one of ``statuses``."""
+    def _reviewed_rows(self, path: Path, wanted: Callable[[str], bool]
+                       ) -> Iterator[tuple[str, dict[str, Any]]]:
+        """(object, row with its image) of each row with a box whose status is one of
+        ``statuses``, read only while ``wanted(object)`` (images are read row by row)."""
         from ovla_data.shards import ShardReader
 
         reader = ShardReader(path)
         if "status" not in reader.schema.names or reader.kind != "image":
             raise DetectorError(f"{path} is not a reviewed image shard set")
-        for row in reader.iter_rows(columns=["object", "image", "box", "status"]):
-            if row["status"] in self.statuses and row["box"] is not None:
-                yield row["object"], row
+        picks = [(i, row["object"]) for i, row in enumerate(
+                 reader.iter_rows(columns=["object", "box", "status"]))
+                 if row["status"] in self.statuses and row["box"] is not None]
+        for index, obj in picks:
+            if wanted(obj):
+                yield obj, reader.row(index, columns=["object", "image", "box", "status"])
 
     @staticmethod
     def _crop(row: dict[str, Any], flags: int) -> np.ndarray | None:
@@ -216,10 +221,9 @@ class ExemplarDetector(Detector):
 
         found: dict[str, list[Exemplar]] = {}
         digest = hashlib.sha256()
-        for obj, row in self._reviewed_rows(path):
+        for obj, row in self._reviewed_rows(
+                path, lambda o: len(found.get(o, [])) < self.per_object):
             crops = found.setdefault(obj, [])
-            if len(crops) >= self.per_object:
-                continue
             crop = self._crop(row, cv2.IMREAD_GRAYSCALE)
             if crop is None:
                 continue
@@ -347,9 +351,9 @@ class ExemplarDetector(Detector):
         import cv2
 
         crops: dict[str, list[np.ndarray]] = {}
-        for obj, row in self._reviewed_rows(path):
-            if len(crops.setdefault(obj, [])) >= self.per_object:
-                continue
+        for obj, row in self._reviewed_rows(
+                path, lambda o: len(crops.get(o, [])) < self.per_object):
+            crops.setdefault(obj, [])
             crop = self._crop(row, cv2.IMREAD_COLOR)
             if crop is not None:
                 crops[obj].append(np.ascontiguousarray(crop[:, :, ::-1]))
