@@ -26,6 +26,7 @@ camera's image and model box at each, read once per episode) for the viewer's ke
 
 from __future__ import annotations
 
+import bisect
 from collections import OrderedDict
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -87,11 +88,10 @@ class EpisodeKeyframes:
     def around(self, frame: int) -> tuple[int, ...]:
         """Positions (into ``frames``) of the nearest keyframe before and after ``frame``
         (one when ``frame`` is outside them; none when it is a keyframe itself)."""
-        if frame in self.frames:
+        k = bisect.bisect_left(self.frames, frame)
+        if k < len(self.frames) and self.frames[k] == frame:
             return ()
-        before = [k for k, f in enumerate(self.frames) if f < frame]
-        after = [k for k, f in enumerate(self.frames) if f > frame]
-        return tuple(([before[-1]] if before else []) + ([after[0]] if after else []))
+        return tuple(([k - 1] if k > 0 else []) + ([k] if k < len(self.frames) else []))
 
 
 @dataclass(frozen=True)

@@ -406,6 +406,11 @@ class ReviewSession:
         self.clock = clock
         self._prefetch = Prefetcher(load)
         self._positions = {item.sample_id: k for k, item in enumerate(self.queue)}
+        self._by_episode: dict[str, list[int]] = {}
+        for k, item in enumerate(self.queue):
+            if item.episode_id is not None:
+                self._by_episode.setdefault(item.episode_id, []).append(k)
+        self._flags: list[bool] | None = None
         self.summary = SessionSummary(queue=len(self.queue),
                                       spot_checks=sum(it.spot_check for it in self.queue))
 
@@ -432,8 +437,17 @@ class ReviewSession:
             k += 1
         return k
 
-    def _count(self) -> int:
-        return sum(1 for k in range(len(self.queue)) if self._decided(k))
+    def _count(self, changed: str | None = None) -> int:
+        """Decided queue entries; after a decision on ``changed`` only its episode (or the
+        row itself) is looked at again, so a keystroke costs O(episode), not O(queue)."""
+        position = self._positions.get(changed) if changed is not None else None
+        if self._flags is None or position is None:
+            self._flags = [self._decided(k) for k in range(len(self.queue))]
+        else:
+            episode = self.queue[position].episode_id
+            for k in self._by_episode.get(episode, [position]) if episode else [position]:
+                self._flags[k] = self._decided(k)
+        return sum(self._flags)
 
     def _progress(self) -> str:
         s = self.summary
@@ -555,7 +569,7 @@ class ReviewSession:
         s = self.summary
         decision = self.log.record(sample.sample_id, action, box=box, candidate=candidate,
                                    replaced=sample.model_box, reason=reason)
-        s.decided = self._count()
+        s.decided = self._count(sample.sample_id)
         s.this_session += 1
         s.actions[action] = s.actions.get(action, 0) + 1
         self.viewer.update(sample, total=len(self.queue), decision=decision,
@@ -599,7 +613,7 @@ class ReviewSession:
                 _write_line(self.out, "  ! nothing to undo")
                 return None
             self.summary.undone += 1
-            self.summary.decided = self._count()
+            self.summary.decided = self._count(last.sample_id)
             _write_line(self.out, f"  undid: {describe(last)} on {last.sample_id}")
             if last.sample_id == sample.sample_id:
                 self.viewer.update(sample, total=len(self.queue),
