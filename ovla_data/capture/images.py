@@ -578,6 +578,20 @@ def encode_jpeg(image: np.ndarray, quality: int = JPEG_QUALITY) -> bytes:
     return buf.tobytes()
 
 
+
+def reduced_color_flag(longest: int, at_least: int) -> int:
+    """The ``cv2.imdecode`` colour flag that decodes an image whose longest side is ``longest``
+    pixels at 1/8, 1/4 or 1/2 scale (JPEG scales the DCT itself) while keeping at least
+    ``at_least`` pixels on that side; ``IMREAD_COLOR`` when no reduction fits. BGR out."""
+    import cv2
+
+    for factor, reduced in ((8, cv2.IMREAD_REDUCED_COLOR_8), (4, cv2.IMREAD_REDUCED_COLOR_4),
+                            (2, cv2.IMREAD_REDUCED_COLOR_2)):
+        if longest // factor >= at_least:
+            return reduced
+    return cv2.IMREAD_COLOR
+
+
 def _decode(data: bytes, header: ImageHeader, max_side: int | None) -> np.ndarray:
     import cv2
     import numpy as np
@@ -592,12 +606,8 @@ def _decode(data: bytes, header: ImageHeader, max_side: int | None) -> np.ndarra
     if header.format == "jpeg":
         flags = cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION
         if max_side is not None:  # let libjpeg scale the DCT: 2-8x fewer pixels to decode
-            for factor, reduced in ((8, cv2.IMREAD_REDUCED_COLOR_8),
-                                    (4, cv2.IMREAD_REDUCED_COLOR_4),
-                                    (2, cv2.IMREAD_REDUCED_COLOR_2)):
-                if max(header.width, header.height) // factor >= max_side:
-                    flags = reduced | cv2.IMREAD_IGNORE_ORIENTATION
-                    break
+            flags = reduced_color_flag(max(header.width, header.height), max_side) \
+                | cv2.IMREAD_IGNORE_ORIENTATION
     else:
         flags = cv2.IMREAD_UNCHANGED  # keeps depth and alpha, ignores PNG/WebP orientation
     try:

@@ -21,7 +21,6 @@ from pathlib import Path
 
 import numpy as np
 
-from ovla_data.errors import OvlaError
 from ovla_data.report import plot
 from ovla_data.report._rows import (
     camera_index,
@@ -253,16 +252,17 @@ def _text_color(color) -> tuple[int, int, int]:
     return (0, 0, 0) if 0.299 * r + 0.587 * g + 0.114 * b > 140 else (255, 255, 255)
 
 
-def _decode(data: bytes | None) -> np.ndarray | None:
-    """BGR pixels, or None when the bytes are not an image (shown as a placeholder)."""
-    from ovla_data.annotate import decode_rgb
+def _decode(data: bytes | None, longest: int, thumb: int) -> np.ndarray | None:
+    """BGR pixels at the smallest JPEG scale that still fills ``thumb`` (the image's longest
+    side is ``longest`` pixels), or None when the bytes are not an image (a placeholder)."""
+    import cv2
+
+    from ovla_data.capture.images import reduced_color_flag
 
     if not data:
         return None
-    try:
-        return np.ascontiguousarray(decode_rgb(data)[:, :, ::-1])
-    except OvlaError:
-        return None
+    pixels = cv2.imdecode(np.frombuffer(data, np.uint8), reduced_color_flag(longest, thumb))
+    return pixels if pixels is not None and pixels.ndim == 3 else None
 
 
 def _thumbnail(row: dict, robot: bool, thumb: int, *, propagated: bool
@@ -272,7 +272,7 @@ def _thumbnail(row: dict, robot: bool, thumb: int, *, propagated: bool
 
     width, height = image_size(row, robot)
     data = (row["images"][camera_index(row)] if robot else row["image"]) or {}
-    pixels = _decode(data.get("bytes"))
+    pixels = _decode(data.get("bytes"), max(width, height), thumb)
     scale = thumb / max(width, height)
     tw, th = max(1, round(width * scale)), max(1, round(height * scale))
     ox, oy = (thumb - tw) // 2, (thumb - th) // 2
@@ -432,9 +432,12 @@ def render_preview(
     places = {index: (r, c) for r, name in enumerate(names)
               for c, index in enumerate(picked[name])}
     cells = []
+    wanted = [n for n in reader.schema.names if n != "truth"]
+    if "truth" in reader.schema.names:  # the visible box, without the masks' bytes
+        wanted.append("truth.list.element.modal" if robot else "truth.modal")
     for index in sorted(places):  # in set order: each row group is read once
         r, c = places[index]
-        row = reader.row(index)
+        row = reader.row(index, columns=wanted)
         x, y = _cell_origin(r, c, thumb)
         propagated = robot and row.get("box_origin") == "propagated"
         image, scale, offset = _thumbnail(row, robot, thumb, propagated=propagated)
