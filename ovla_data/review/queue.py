@@ -84,6 +84,8 @@ class EpisodeKeyframes:
     sample_ids: tuple[str, ...] = ()
     visible: tuple[bool, ...] = ()
     settled: tuple[bool, ...] = ()
+    steps: tuple[tuple[int, str], ...] = ()
+    """(frame, ``sample_id``) of every step of the episode, in frame order."""
 
     def around(self, frame: int) -> tuple[int, ...]:
         """Positions (into ``frames``) of the nearest keyframe before and after ``frame``
@@ -122,26 +124,38 @@ class QueueItem:
                 and bool(self.keyframes.frames))
 
 
-def covered(item: QueueItem, final: Mapping[str, ReviewDecision]) -> bool:
-    """Whether a propagated step needs no look of its own: a person decided a keyframe beside
-    it, every keyframe beside it is decided (or settled without review, then with the model's
-    box), none of them was rejected, and they agree on visibility."""
-    if not item.propagated or item.frame_index is None:
+FixedFrames = tuple[tuple[int, ...], tuple[tuple[bool, bool, bool], ...]]
+"""Sorted frames of an episode's fixed steps and, for each, (visible, settled, by a person)."""
+
+
+def fixed_frames(episode: EpisodeKeyframes, final: Mapping[str, ReviewDecision]
+                 ) -> FixedFrames:
+    """The steps ``apply`` re-propagates from: every decided step but a reject (a person's),
+    and every undecided keyframe (the model's; settled unless it needs review)."""
+    fixed: dict[int, tuple[bool, bool, bool]] = {}
+    for k, frame in enumerate(episode.frames):
+        if episode.sample_ids[k] not in final:
+            fixed[frame] = (episode.visible[k], episode.settled[k], False)
+    for frame, sample_id in episode.steps:
+        decision = final.get(sample_id)
+        if decision is not None and decision.action != "reject":
+            fixed[frame] = (decision.box is not None, True, True)
+    frames = tuple(sorted(fixed))
+    return frames, tuple(fixed[f] for f in frames)
+
+
+def covered(item: QueueItem, final: Mapping[str, ReviewDecision],
+            fixed: FixedFrames | None = None) -> bool:
+    """Whether a propagated step needs no look of its own, by ``apply``'s rule: a person fixed
+    a step beside it, every fixed step beside it is settled, and they agree on visibility.
+    ``fixed`` is ``fixed_frames`` of its episode, when the caller already has it."""
+    if not item.propagated or item.frame_index is None or item.sample_id in final:
         return False
-    episode = item.keyframes
-    visible, decided = set(), False
-    for k in episode.around(item.frame_index):
-        decision = final.get(episode.sample_ids[k])
-        if decision is None:
-            if not episode.settled[k]:
-                return False
-            visible.add(episode.visible[k])
-        elif decision.action == "reject":
-            return False
-        else:
-            decided = True
-            visible.add(decision.box is not None)
-    return decided and len(visible) == 1
+    frames, states = fixed if fixed is not None else fixed_frames(item.keyframes, final)
+    k = bisect.bisect_left(frames, item.frame_index)
+    beside = [states[j] for j in (k - 1, k) if 0 <= j < len(frames)]
+    return (any(human for _, _, human in beside) and all(s for _, s, _ in beside)
+            and len({visible for visible, _, _ in beside}) == 1)
 
 
 def _score(row: dict) -> float | None:
@@ -195,13 +209,16 @@ def read_items(reader: ShardReader) -> list[QueueItem]:
     by_episode: dict[str, list[tuple]] = {}
     for key in keys:
         by_episode.setdefault(key[0], []).append(key[1:])
+    steps: dict[str, list[tuple[int, str]]] = {}
+    for item in items:
+        steps.setdefault(item.episode_id, []).append((item.frame_index, item.sample_id))
     episodes = {}
     for item in items:
         if item.episode_id not in episodes:
             found = sorted(by_episode.get(item.episode_id, []))
-            episodes[item.episode_id] = EpisodeKeyframes(item.episode_id, *(
-                tuple(column) for column in zip(*found, strict=True))) if found else \
-                EpisodeKeyframes(item.episode_id)
+            columns = [tuple(c) for c in zip(*found, strict=True)] if found else [()] * 5
+            episodes[item.episode_id] = EpisodeKeyframes(
+                item.episode_id, *columns, steps=tuple(sorted(steps[item.episode_id])))
     return [replace(item, keyframes=episodes[item.episode_id]) for item in items]
 
 

@@ -43,12 +43,14 @@ from ovla_data.records import Box, ReviewDecision
 from ovla_data.review.errors import CommandError, ReviewError
 from ovla_data.review.log import CorrectionsLog, changed_by, same_box
 from ovla_data.review.queue import (
+    FixedFrames,
     Prefetcher,
     QueueItem,
     QueueSpec,
     ReviewSample,
     SampleLoader,
     covered,
+    fixed_frames,
 )
 from ovla_data.review.viewer import KEYS_HELP, ReviewViewer, describe
 
@@ -416,10 +418,10 @@ class ReviewSession:
 
     # -- where to go --------------------------------------------------------------------
 
-    def _decided(self, position: int) -> bool:
-        """Decided, or a propagated step the decided keyframes beside it cover."""
+    def _decided(self, position: int, fixed: FixedFrames | None = None) -> bool:
+        """Decided, or a propagated step the fixed steps beside it cover."""
         item = self.queue[position]
-        return item.sample_id in self.log.final or covered(item, self.log.final)
+        return item.sample_id in self.log.final or covered(item, self.log.final, fixed)
 
     def _walk(self) -> list[int]:
         """Queue positions in visiting order: after the last decision in force, round once."""
@@ -444,9 +446,12 @@ class ReviewSession:
         if self._flags is None or position is None:
             self._flags = [self._decided(k) for k in range(len(self.queue))]
         else:
-            episode = self.queue[position].episode_id
-            for k in self._by_episode.get(episode, [position]) if episode else [position]:
-                self._flags[k] = self._decided(k)
+            item = self.queue[position]
+            fixed = fixed_frames(item.keyframes, self.log.final) if item.keyframes else None
+            positions = self._by_episode.get(item.episode_id, [position]) if item.episode_id \
+                else [position]
+            for k in positions:
+                self._flags[k] = self._decided(k, fixed)
         return sum(self._flags)
 
     def _progress(self) -> str:

@@ -61,7 +61,8 @@ def test_a_step_between_is_covered_once_both_keyframes_beside_it_agree(episode, 
         log.record(ids[9], "accept", box=Box.from_xyxy(KEYFRAME_BOXES[9]))
         assert covered(step7, log.final) and not covered(step3, log.final)
         log.record(ids[0], "reject")
-        assert not covered(step3, log.final), "a rejected keyframe covers nothing"
+        assert covered(step3, log.final), "as apply does: a rejected keyframe is not fixed, " \
+            "so 5 alone is beside 3 and its box is carried back"
 
 
 def test_reviewing_the_keyframes_settles_the_episode(episode, run_script):
@@ -119,19 +120,20 @@ def test_a_decided_step_between_keyframes_acts_as_a_keyframe(episode, tmp_path):
 
 def test_not_visible_keyframes_leave_no_stale_box(episode, run_script, tmp_path):
     # 5 and 9 not visible, 0 accepted; then the steps between 0 and 5 come up (the object
-    # leaves somewhere there): 1 and 2 boxed, 3 and 4 not visible; 6-8 are never shown
-    script = "n\nn\naccept\nedit 3 3 11 11\nedit 4 4 12 12\nn\nn\n"
+    # leaves somewhere there): 1 and 2 boxed, 3 not visible, which settles 4 (between two
+    # not-visible steps, as apply has it); 6-8 are never shown
+    script = "n\nn\naccept\nedit 3 3 11 11\nedit 4 4 12 12\nn\n"
     summary, log, out = run_script(episode, script)
-    assert summary.decided == 10 and not summary.quit and summary.this_session == 7
+    assert summary.decided == 10 and not summary.quit and summary.this_session == 6
     assert "step 1 is propagated from 0 and 5" in out and "step 6 is" not in out
     apply_decisions(episode, log, tmp_path / "reviewed")
     got = _by_frame(tmp_path / "reviewed")
     for t in (3, 4, 5, 6, 7, 8, 9):
         assert got[t].box is None and got[t].box_origin == "none", t
-        assert got[t].status == ("not_visible" if t in (3, 4, 5, 9) else "auto"), t
+        assert got[t].status == ("not_visible" if t in (3, 5, 9) else "auto"), t
     assert [_xyxy(got[t].box) for t in (0, 1, 2)] == [[2, 2, 10, 10], [3, 3, 11, 11],
                                                       [4, 4, 12, 12]]
-    assert got[7].provenance.detector == "propagation" and got[4].provenance.source == "human"
+    assert got[7].provenance.detector == "propagation" and got[3].provenance.source == "human"
 
 
 def test_without_the_steps_in_between_the_visibility_change_stays_to_review(episode,
@@ -206,3 +208,19 @@ def test_the_loader_reads_the_keyframes_once_per_episode(episode, monkeypatch):
     kf5 = next(k for k in samples[0].keyframes if k.frame_index == 5)
     assert kf5.view.name == "right" and kf5.view.data[:2] == b"\xff\xd8"
     assert _xyxy(kf5.box) == list(KEYFRAME_BOXES[5])
+
+
+def test_the_session_skips_exactly_what_apply_settles(episode, tmp_path):
+    queue = build_queue(ShardReader(episode), QueueSpec(mode="all"))
+    by_frame = {it.frame_index: it for it in queue if it.episode_id.endswith("0")}
+    with CorrectionsLog(tmp_path / "c.jsonl", reviewer="ana") as log:
+        log.record(by_frame[2].sample_id, "not_visible")
+        log.record(by_frame[0].sample_id, "accept", box=Box.from_xyxy(KEYFRAME_BOXES[0]))
+        log.record(by_frame[5].sample_id, "accept", box=Box.from_xyxy(KEYFRAME_BOXES[5]))
+        skipped = {f for f, it in by_frame.items() if covered(it, log.final)}
+    apply_decisions(episode, tmp_path / "c.jsonl", tmp_path / "reviewed")
+    got = _by_frame(tmp_path / "reviewed")
+    settled = {f for f, row in got.items() if f not in (0, 2, 5) and row.status != "needs_review"}
+    assert skipped == settled
+    assert {1, 3, 4} & skipped == set(), "visible on one side, not on the other"
+    assert got[1].status == got[3].status == "needs_review"
