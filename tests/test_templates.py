@@ -527,7 +527,10 @@ def test_string_seed_is_stable_across_processes() -> None:
 
 
 def test_question_seed_types_and_names() -> None:
-    assert render_question("cup", paraphrase=True).endswith(("cup.", "cup?", "box."))
+    from ovla_data.templates import _questions
+
+    pool = {q.replace("{object}", "cup") for q in _questions()[1]}
+    assert all(render_question("cup", paraphrase=True) in pool for _ in range(20))
     with pytest.raises(TypeError, match="seed"):
         render_question("cup", seed=1.5, paraphrase=True)  # type: ignore[arg-type]
     with pytest.raises(InvalidObjectNameError):
