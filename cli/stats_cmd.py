@@ -50,15 +50,14 @@ def stats(
     Example: ovla-data stats data/annotated --out data/stats
     """
     from ovla_data.cli._progress import progress_bar
-    from ovla_data.report import check_reportable, check_stats_out, compute_stats, write_stats
+    from ovla_data.report import check_stats_out, compute_stats, write_stats
     from ovla_data.shards import ShardReader
 
-    reader = ShardReader(shardset)
-    check_reportable(reader)
     if out is not None:
         check_stats_out(out)
+    reader = ShardReader(shardset)
     with progress_bar("counting", len(reader)) as advance:
-        report = compute_stats(shardset, progress=advance)
+        report = compute_stats(reader, progress=advance)
     console = Console()
     robot = report.kind == "robot_step"
     what = "steps" if robot else "rows"

@@ -175,9 +175,10 @@ def _columns(reader: ShardReader, robot: bool) -> list[str]:
     return columns
 
 
-def compute_stats(shardset: str | Path, *,
+def compute_stats(shardset: str | Path | ShardReader, *,
                   progress: Callable[[int], None] | None = None) -> ShardSetStats:
-    """Count and measure an image or robot-step shard set (reads no image bytes).
+    """Count and measure an image or robot-step shard set (a path or an open reader; reads no
+    image bytes).
 
     ``progress(n)`` is called after every batch of ``n`` rows.
 
@@ -185,7 +186,7 @@ def compute_stats(shardset: str | Path, *,
         >>> stats = compute_stats("data/sim-annotated")
         >>> stats.objects, stats.boxes.area_fraction.summary.median
     """
-    reader = ShardReader(shardset)
+    reader = shardset if isinstance(shardset, ShardReader) else ShardReader(shardset)
     check_reportable(reader)
     robot = is_robot(reader)
     annotated = "box" in reader.schema.names
@@ -240,7 +241,7 @@ def compute_stats(shardset: str | Path, *,
             progress(batch.num_rows)
     per_episode = Counter(episodes.values())
     return ShardSetStats(
-        shard_set=str(shardset),
+        shard_set=str(reader.directory),
         kind=reader.kind,
         row_model=reader.manifest.row_model,
         rows=rows,
