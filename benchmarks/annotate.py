@@ -5,8 +5,11 @@ Run: python benchmarks/annotate.py [--images 40] [--size 640x480]
 Renders sim captures once, then for the border backend and a tiny randomly initialised OWLv2
 (the real transformers loading, batching and post-processing code; random weights cost the
 same as trained ones) at batch sizes 1, 4 and 16, it times a full ``annotate`` run on one
-worker (decode, detect, decide, write) and, inside it, the detector's ``detect`` calls. The
-goal is at most 5% of the wall time outside ``detect``.
+worker (decode, detect, decide, write) and, inside it, the detector's ``detect`` calls and,
+for transformers, the model's forward alone. The goal is at most 5% of the wall time outside
+the detector: ``detect`` is the pipeline's share; ``forward`` adds the Hugging Face image
+processor (on CPU without torchvision, OWLv2's anti-aliased scipy resize), which a tiny random
+model makes look large next to its almost free forward.
 """
 
 from __future__ import annotations
@@ -21,11 +24,12 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def timed_annotate(captures: Path, out: Path, detector: str, options: dict, batch: int):
-    """(rows, wall s, s inside the per-row-group tasks, s inside ``detect``) of one run."""
+    """(rows, wall s, s inside the per-row-group tasks, s inside ``detect``, s inside the
+    model's forward or None) of one run."""
     from ovla_data import annotate as annotate_module
     from ovla_data.annotate import annotate
 
-    spent = {"detect": 0.0}
+    spent = {"detect": 0.0, "forward": 0.0}
     original_build = annotate_module.DetectorSpec.build
 
     def build(spec):
@@ -40,6 +44,19 @@ def timed_annotate(captures: Path, out: Path, detector: str, options: dict, batc
                 spent["detect"] += time.perf_counter() - start
 
         built.detect = timed
+        model = getattr(built, "_model", None)
+        if model is not None:
+            forward = model.forward
+
+            def timed_forward(*args, **kwargs):
+                start = time.perf_counter()
+                try:
+                    return forward(*args, **kwargs)
+                finally:
+                    spent["forward"] += time.perf_counter() - start
+
+            model.forward = timed_forward
+            spent["has_forward"] = True
         return built
 
     from ovla_data.engines import local
@@ -65,7 +82,8 @@ def timed_annotate(captures: Path, out: Path, detector: str, options: dict, batc
     finally:
         annotate_module.DetectorSpec.build = original_build
         local.run_task = original_task
-    return summary.rows, wall, spent["tasks"], spent["detect"]
+    forward = spent["forward"] if spent.get("has_forward") else None
+    return summary.rows, wall, spent["tasks"], spent["detect"], forward
 
 
 def main() -> None:
@@ -86,7 +104,8 @@ def main() -> None:
                        workers=1)
     print(f"{per_object * len(rig.objects)} sim captures at {width}x{height}, one worker")
     print(f"{'backend':<22}{'batch':>6}{'images/s':>10}{'wall s':>8}{'setup s':>9}"
-          f"{'tasks s':>9}{'detect s':>10}{'outside detect, in tasks':>26}")
+          f"{'tasks s':>9}{'detect s':>10}{'outside detect':>16}{'forward s':>11}"
+          f"{'outside forward':>17}")
     runs = [("border", {}, 8)]
     try:
         sys.path.insert(0, str(ROOT / "tests"))
@@ -97,13 +116,52 @@ def main() -> None:
     except ImportError as err:
         print(f"(transformers runs skipped: {err}; install the hf extra)")
     for k, (name, options, batch) in enumerate(runs):
-        rows, wall, tasks, inside = timed_annotate(captures, work / f"out-{k}", name, options,
-                                                   batch)
+        rows, wall, tasks, inside, forward = timed_annotate(captures, work / f"out-{k}", name,
+                                                            options, batch)
         label = "tiny OWLv2 (random)" if name == "transformers" else name
+        model = (f"{forward:>11.2f}{(tasks - forward) / tasks:>17.1%}" if forward is not None
+                 else f"{'-':>11}{'-':>17}")
         print(f"{label:<22}{batch:>6}{rows / wall:>10.1f}{wall:>8.2f}{wall - tasks:>9.2f}"
-              f"{tasks:>9.2f}{inside:>10.2f}{(tasks - inside) / tasks:>26.1%}")
+              f"{tasks:>9.2f}{inside:>10.2f}{(tasks - inside) / tasks:>16.1%}{model}")
     print("setup: reading the input manifest, building the detector (loading weights), "
           "writing the manifest and the summary; it does not grow with the rows.")
+    preprocessing(width, height)
+
+
+def preprocessing(width: int, height: int, repeats: int = 5) -> None:
+    """OWLv2-B/16's preprocessing to 960x960: the Hugging Face processor (scipy, no
+    torchvision) against ``owlv2_pixel_values`` (OpenCV), same process, best of ``repeats``."""
+    import numpy as np
+
+    try:
+        from PIL import Image
+        from transformers import Owlv2ImageProcessor
+    except ImportError:
+        return
+    from ovla_data.detect.hf import owlv2_pixel_values
+
+    processor = Owlv2ImageProcessor()
+    image = (np.random.default_rng(0).random((height, width, 3)) * 255).astype(np.uint8)
+
+    def best(fn) -> float:
+        fn()
+        times = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - start)
+        return min(times)
+
+    reference = best(lambda: processor([Image.fromarray(image)], return_tensors="np"))
+    ours = owlv2_pixel_values([image], processor)
+    if ours is None:
+        print("(OWLv2 preprocessing: this processor is not the scipy one; nothing to compare)")
+        return
+    fast = best(lambda: owlv2_pixel_values([image], processor))
+    same = np.abs(ours - processor([Image.fromarray(image)],
+                                   return_tensors="np")["pixel_values"]).max()
+    print(f"OWLv2 preprocessing {width}x{height} -> 960x960: processor {reference * 1000:.0f} ms,"
+          f" OpenCV {fast * 1000:.0f} ms ({reference / fast:.1f}x), max difference {same:.1e}")
 
 
 if __name__ == "__main__":

@@ -334,11 +334,7 @@ class ExemplarDetector(Detector):
                 f"guided mode needs an OWLv2 or OWL-ViT checkpoint ({', '.join(OWL_MODEL_TYPES)})")
 
     def _pixels(self, images: Sequence[np.ndarray]) -> Any:
-        from PIL import Image
-
-        pixels = self._owl._processor.image_processor([Image.fromarray(a) for a in images],
-                                                      return_tensors="pt")["pixel_values"]
-        return pixels.to(self._owl.device, self._owl.dtype)
+        return self._owl.pixel_values(images).to(self._owl.device, self._owl.dtype)
 
     def _image_features(self, pixels: Any) -> tuple[Any, Any]:
         """(patch features B x P x D, feature map B x h x w x D) of preprocessed images."""

@@ -117,6 +117,84 @@ def owl_to_detections(
     return Detections(xyxy, scores[keep], query_ids[keep]).clipped(width, height).sorted()
 
 
+def _mirror_lerp(n: int, m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(first index, second index, weight) of linear zoom from ``n`` to ``m`` samples with
+    pixel-edge alignment and mirrored borders, as ``scipy.ndimage.zoom(order=1,
+    mode="mirror", grid_mode=True)`` samples."""
+    c = (np.arange(m, dtype=np.float64) + 0.5) * (n / m) - 0.5
+    if n > 1:
+        period = 2 * (n - 1)
+        c = np.abs(c) % period
+        c = np.where(c > n - 1, period - c, c)
+    else:
+        c = np.zeros_like(c)
+    first = np.clip(np.floor(c).astype(np.int64), 0, n - 1)
+    return first, np.minimum(first + 1, n - 1), (c - first).astype(np.float32)
+
+
+def _zoom_square(image: np.ndarray, side: int) -> np.ndarray:
+    """A square H x H x 3 float32 image zoomed to ``side`` like scipy's mirrored linear zoom:
+    OpenCV's linear resize, which clamps at the borders where scipy mirrors, so the few
+    border rows and columns sampled from outside the image are redone (upscaling only)."""
+    import cv2
+
+    n = image.shape[0]
+    out = cv2.resize(image, (side, side), interpolation=cv2.INTER_LINEAR)
+    if side <= n:
+        return out
+    first, second, weight = _mirror_lerp(n, side)
+    centre = (np.arange(side) + 0.5) * (n / side) - 0.5
+    edge = np.where((centre < 0) | (centre > n - 1))[0]
+    w = weight[:, None, None]
+    by_rows = image[first] * (1 - w) + image[second] * w  # side x n x 3
+    we = weight[edge][None, :, None]
+    out[:, edge] = by_rows[:, first[edge]] * (1 - we) + by_rows[:, second[edge]] * we
+    rows = by_rows[edge]
+    out[edge] = rows[:, first] * (1 - w.transpose(1, 0, 2)) + rows[:, second] * \
+        w.transpose(1, 0, 2)
+    return out
+
+
+def owlv2_pixel_values(images: Sequence[np.ndarray], image_processor: Any) -> np.ndarray | None:
+    """OWLv2's preprocessing with OpenCV: B x 3 x S x S float32, or None to use the processor.
+
+    Hugging Face's OWLv2 processor without torchvision rescales to 0-1, pads to a square with
+    zeros at the bottom and right, Gaussian-filters with sigma ``(factor - 1) / 2`` (mirrored
+    borders) and zooms linearly to ``S`` with scipy, then normalises: about 35 ms for a 640x480
+    image, more than a tiny model's forward and a large share of a GPU's. The same steps in
+    OpenCV (``BORDER_REFLECT_101`` is scipy's ``mirror``; ``_zoom_square``) give the same
+    values to float rounding, several times faster. A setting this does not reproduce (another
+    processor class, padding or resizing off, a non-square size) returns None.
+    """
+    import cv2
+
+    p = image_processor
+    size = getattr(p, "size", None)
+    height = getattr(size, "height", None)
+    if not (type(p).__name__ == "Owlv2ImageProcessorPil" and height
+            and height == getattr(size, "width", None) and getattr(p, "do_resize", False)
+            and getattr(p, "do_pad", False) and getattr(p, "do_rescale", False)
+            and getattr(p, "do_normalize", False)):
+        return None
+    mean = np.asarray(p.image_mean, np.float32)
+    std = np.asarray(p.image_std, np.float32)
+    out = np.empty((len(images), 3, height, height), np.float32)
+    for i, image in enumerate(images):
+        h, w = image.shape[:2]
+        side = max(h, w)
+        square = np.zeros((side, side, 3), np.float32)
+        square[:h, :w] = image.astype(np.float32) * np.float32(p.rescale_factor)
+        factor = side / height
+        if factor > 1:
+            sigma = (factor - 1) / 2
+            radius = int(4.0 * sigma + 0.5)  # scipy's truncate = 4
+            square = cv2.GaussianBlur(square, (2 * radius + 1, 2 * radius + 1), sigmaX=sigma,
+                                      sigmaY=sigma, borderType=cv2.BORDER_REFLECT_101)
+        resized = np.clip(_zoom_square(square, height), square.min(), square.max())
+        out[i] = ((resized - mean) / std).transpose(2, 0, 1)
+    return out
+
+
 def _grounding_name(query: str) -> str:
     text = " ".join(re.sub(r"[.?]", " ", query.lower()).split())
     if not text:
@@ -448,6 +526,17 @@ class TransformersDetector(Detector):
             return self._detect_owl(requests)
         return self._detect_grounding(requests)
 
+    def pixel_values(self, images: Sequence[np.ndarray]) -> Any:
+        """The OWL model's input tensor for RGB uint8 ``images`` (OpenCV for OWLv2 where it
+        reproduces the processor, ``owlv2_pixel_values``; else the processor)."""
+        fast = owlv2_pixel_values(images, self._processor.image_processor)
+        if fast is not None:
+            return self._torch.from_numpy(fast)
+        from PIL import Image
+
+        return self._processor.image_processor([Image.fromarray(a) for a in images],
+                                               return_tensors="pt")["pixel_values"]
+
     def _pil_images(self, requests: Sequence[DetectionRequest]) -> list[Any]:
         from PIL import Image
 
@@ -467,8 +556,7 @@ class TransformersDetector(Detector):
             texts = [q for r in batch for q in (*r.queries, *[" "] * (most - len(r.queries)))]
             text = tokenizer(texts, padding="max_length", truncation=True, max_length=max_length,
                              return_tensors="pt")
-            pixels = self._processor.image_processor(self._pil_images(batch),
-                                                     return_tensors="pt")["pixel_values"]
+            pixels = self.pixel_values([r.image for r in batch])
             with torch.inference_mode():
                 out = self._model(input_ids=text["input_ids"].to(self.device),
                                   attention_mask=text["attention_mask"].to(self.device),

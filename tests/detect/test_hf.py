@@ -158,11 +158,10 @@ def test_bad_options(options, match, checkpoints):
         TransformersDetector(str(checkpoints["owlv2"]), **options)
 
 
-def test_cuda_without_gpu_is_refused(checkpoints):
+def test_cuda_without_gpu_is_refused(checkpoints, monkeypatch):
     import torch
 
-    if torch.cuda.is_available():
-        pytest.skip("needs a machine without a GPU")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)  # as on a CPU-only machine
     with pytest.raises(DetectorError, match="no CUDA GPU"):
         TransformersDetector(str(checkpoints["owlv2"]), device="cuda")
 
@@ -424,3 +423,21 @@ def test_close_is_idempotent_and_final(checkpoints):
     detector.close()
     with pytest.raises(DetectorError, match="closed"):
         detector.detect([DetectionRequest(image(20, 20), ("cup",))])
+
+
+@pytest.mark.parametrize("shape", [(300, 400), (61, 45), (40, 64), (1000, 700)])
+def test_owlv2_pixels_with_opencv_match_the_processor(checkpoints, shape):
+    from PIL import Image
+    from transformers import AutoProcessor
+
+    from ovla_data.detect.hf import owlv2_pixel_values
+
+    processor = AutoProcessor.from_pretrained(checkpoints["owlv2"]).image_processor
+    rng = np.random.default_rng(1)
+    image = (rng.random((*shape, 3)) * 255).astype(np.uint8)
+    reference = processor([Image.fromarray(image)], return_tensors="np")["pixel_values"]
+    got = owlv2_pixel_values([image], processor)
+    assert got is not None and got.shape == reference.shape and got.dtype == np.float32
+    np.testing.assert_allclose(got, reference, atol=1e-4)
+    processor.do_pad = False
+    assert owlv2_pixel_values([image], processor) is None
